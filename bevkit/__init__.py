@@ -1,0 +1,12 @@
+"""bevkit: what does a reinforcement-learning driver need to see?
+
+A light urban simulator on highway-env, a dataset of perturbed autopilot driving, perception
+models that predict the privileged bird's-eye view from cameras, and the closed-loop study of
+what each swap costs.
+"""
+
+__version__ = "0.1.0"
+
+
+class BevkitError(Exception):
+    """An error caused by the user's input: the message says what was wrong and how to fix it."""

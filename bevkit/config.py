@@ -1,0 +1,177 @@
+"""Presets and typed configs.
+
+Every command takes `--preset {paper,cpu,tiny}` and `--set section.field=value` overrides. A config
+is a tree of dataclasses; `to_dict`/`from_dict` give its JSON form, written beside every dataset
+and checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from bevkit import BevkitError
+
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class BevConfig:
+    """Privileged BEV raster (SPEC 7). The area is fixed; the resolution comes from the preset."""
+
+    size_px: int = 192
+    px_per_m: float = 5.0
+
+
+@dataclass
+class CameraInputConfig:
+    """Resolution at which models see the cameras (recorded data is always 320x160)."""
+
+    width: int = 320
+    height: int = 160
+
+
+@dataclass
+class SimConfig:
+    """World step and actor settings (SPEC 5)."""
+
+    dt: float = 0.1
+    substeps: int = 2
+    gnss_sigma_m: float = 0.5
+    stop_zone_length_m: float = 8.0
+    light_range_m: float = 50.0
+    vehicles: int = -1  # -1: the town's default (random range in training, fixed in evaluation)
+    pedestrians: int = -1
+    jaywalk_share: float = 0.1
+    blocked_time_s: float = 90.0
+    route_mode: str = "endless"  # "endless" or "route"
+    route_length_m: tuple[float, float] = (500.0, 1500.0)
+    target_speed_mps: float = 6.0
+
+
+@dataclass
+class Config:
+    preset: str = "cpu"
+    bev: BevConfig = field(default_factory=BevConfig)
+    cameras: CameraInputConfig = field(default_factory=CameraInputConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    schema_version: int = SCHEMA_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _paper() -> Config:
+    return Config(preset="paper", bev=BevConfig(192, 5.0), cameras=CameraInputConfig(320, 160))
+
+
+def _cpu() -> Config:
+    return Config(preset="cpu", bev=BevConfig(96, 2.5), cameras=CameraInputConfig(160, 80))
+
+
+def _tiny() -> Config:
+    cfg = Config(preset="tiny", bev=BevConfig(48, 1.25), cameras=CameraInputConfig(64, 32))
+    cfg.sim.gnss_sigma_m = 0.0
+    return cfg
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def _from_value(tp: Any, value: Any, where: str) -> Any:
+    """Convert a JSON value (or a command-line string) to the annotated type."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise BevkitError(f"config: '{where}' must be an object, got {value!r}")
+        return _dataclass_from_dict(tp, value, where)
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_value(args[0], v, where) for v in value)
+        if len(value) != len(args):
+            raise BevkitError(f"config: '{where}' needs {len(args)} values, got {value!r}")
+        return tuple(_from_value(a, v, where) for a, v in zip(args, value))
+    if origin is list:
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        (arg,) = typing.get_args(tp)
+        return [_from_value(arg, v, where) for v in value]
+    if tp is bool:
+        if isinstance(value, str):
+            if value.lower() in ("1", "true", "yes", "on"):
+                return True
+            if value.lower() in ("0", "false", "no", "off"):
+                return False
+            raise BevkitError(f"config: '{where}' must be true or false, got {value!r}")
+        return bool(value)
+    if tp in (int, float, str):
+        try:
+            if tp is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError
+            return tp(value)
+        except (TypeError, ValueError):
+            raise BevkitError(
+                f"config: '{where}' must be {tp.__name__}, got {value!r}") from None
+    return value
+
+
+def _dataclass_from_dict(cls: Any, data: dict, where: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise BevkitError(
+            f"config: unknown field(s) {sorted(unknown)} in '{where or 'config'}'; "
+            f"known: {sorted(names)}")
+    kwargs = {k: _from_value(hints[k], v, f"{where}.{k}".strip(".")) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def from_dict(data: dict) -> Config:
+    version = data.get("schema_version", SCHEMA_VERSION)
+    if not isinstance(version, int) or version > SCHEMA_VERSION:
+        raise BevkitError(
+            f"config schema version {version} is newer than this bevkit understands "
+            f"({SCHEMA_VERSION}); upgrade bevkit to read it")
+    return _dataclass_from_dict(Config, data)
+
+
+def load_json(text: str) -> Config:
+    return from_dict(json.loads(text))
+
+
+def apply_override(cfg: Config, assignment: str) -> None:
+    """Apply one `section.field=value` override in place."""
+    if "=" not in assignment:
+        raise BevkitError(f"override '{assignment}' must look like section.field=value, "
+                          "for example sim.vehicles=20")
+    path, value = assignment.split("=", 1)
+    parts = path.strip().split(".")
+    obj: Any = cfg
+    for p in parts[:-1]:
+        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
+            raise BevkitError(f"override '{path}': no section '{p}'")
+        obj = getattr(obj, p)
+    name = parts[-1]
+    if not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
+        raise BevkitError(f"override '{path}': unknown field '{name}'")
+    tp = typing.get_type_hints(type(obj))[name]
+    setattr(obj, name, _from_value(tp, value, path))
+
+
+def get_config(preset: str = "cpu", overrides: list[str] | None = None) -> Config:
+    if preset not in PRESETS:
+        raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    for o in overrides or []:
+        apply_override(cfg, o)
+    return cfg

@@ -1,0 +1,154 @@
+"""Frames, units and the BEV raster: the one source of truth for geometry.
+
+World frame: x east, y north, z up, yaw counter-clockwise from +x (radians).
+Ego frame: x forward, y left, z up. Its origin is the centre of the ego's footprint on the ground
+(the reference point of highway-env's bicycle model, which integrates the box centre); every
+pose, sensor, infraction and BEV pixel in bevkit refers to that point.
+
+BEV (SPEC 7): a 38.4 m square, heading up, ego centred left-right, 8 m of view behind the ego.
+Pixel coordinates follow OpenCV: column u to the right, row v down, integer values at pixel
+centres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+BEV_AREA_M = 38.4          # side of the BEV square
+BEV_BEHIND_M = 8.0         # metres of view behind the ego reference point
+
+# WGS84, for the local tangent-plane GNSS conversion.
+_WGS84_A = 6378137.0
+_WGS84_E2 = 6.69437999014e-3
+
+
+def wrap_angle(a):
+    """Wrap radians to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def rot2(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def world_to_ego(points, ego_xy, ego_yaw: float) -> np.ndarray:
+    """World (N,2) -> ego frame (N,2)."""
+    p = np.asarray(points, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
+    c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+    return np.stack([c * p[..., 0] + s * p[..., 1], -s * p[..., 0] + c * p[..., 1]], axis=-1)
+
+
+def ego_to_world(points, ego_xy, ego_yaw: float) -> np.ndarray:
+    """Ego frame (N,2) -> world (N,2)."""
+    p = np.asarray(points, dtype=np.float64)
+    c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+    out = np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], axis=-1)
+    return out + np.asarray(ego_xy, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    """The BEV raster at one resolution (the area is fixed by SPEC 7)."""
+
+    size_px: int
+    px_per_m: float
+
+    def __post_init__(self):
+        if self.size_px <= 0 or self.px_per_m <= 0:
+            raise ValueError("BEV size and resolution must be positive")
+        if abs(self.size_px / self.px_per_m - BEV_AREA_M) > 1e-6:
+            raise ValueError(f"BEV {self.size_px} px at {self.px_per_m} px/m does not cover "
+                             f"{BEV_AREA_M} m; use size_px = {BEV_AREA_M} * px_per_m")
+
+    @property
+    def origin_uv(self) -> tuple[float, float]:
+        """Continuous pixel coordinates (OpenCV convention) of the ego reference point."""
+        return (self.size_px / 2 - 0.5, self.size_px - BEV_BEHIND_M * self.px_per_m - 0.5)
+
+    def ego_to_px(self, points) -> np.ndarray:
+        """Ego-frame metres (N,2) -> BEV pixel coordinates (N,2) as (u, v)."""
+        p = np.asarray(points, dtype=np.float64)
+        u0, v0 = self.origin_uv
+        return np.stack([u0 - p[..., 1] * self.px_per_m, v0 - p[..., 0] * self.px_per_m], -1)
+
+    def px_to_ego(self, uv) -> np.ndarray:
+        q = np.asarray(uv, dtype=np.float64)
+        u0, v0 = self.origin_uv
+        return np.stack([(v0 - q[..., 1]) / self.px_per_m, (u0 - q[..., 0]) / self.px_per_m], -1)
+
+    def world_to_px_affine(self, ego_xy, ego_yaw: float) -> np.ndarray:
+        """2x3 matrix taking world metres to BEV pixels for this ego pose."""
+        c, s = math.cos(ego_yaw), math.sin(ego_yaw)
+        k = self.px_per_m
+        u0, v0 = self.origin_uv
+        # ego x = c*dx + s*dy ; ego y = -s*dx + c*dy ; u = u0 - k*y ; v = v0 - k*x
+        a = np.array([[k * s, -k * c], [-k * c, -k * s]])
+        t = np.array([u0, v0]) - a @ np.asarray(ego_xy, dtype=np.float64)
+        return np.hstack([a, t[:, None]])
+
+    def cell_centres_ego(self) -> np.ndarray:
+        """Ego-frame metres of every pixel centre, shape (H, W, 2)."""
+        v, u = np.mgrid[0:self.size_px, 0:self.size_px].astype(np.float64)
+        return self.px_to_ego(np.stack([u, v], -1))
+
+
+@dataclass(frozen=True)
+class GeoOrigin:
+    """A town's geodetic origin; local tangent-plane conversion (SPEC 3)."""
+
+    lat0: float
+    lon0: float
+    alt0: float = 0.0
+
+    def _radii(self) -> tuple[float, float]:
+        phi = math.radians(self.lat0)
+        w = 1.0 - _WGS84_E2 * math.sin(phi) ** 2
+        meridian = _WGS84_A * (1 - _WGS84_E2) / w ** 1.5
+        normal = _WGS84_A / math.sqrt(w)
+        return meridian, normal * math.cos(phi)
+
+    def to_gnss(self, xy, z=0.0) -> np.ndarray:
+        """Local metres (x east, y north) -> (lat, lon, alt) in degrees / metres."""
+        m, n = self._radii()
+        p = np.asarray(xy, dtype=np.float64)
+        lat = self.lat0 + np.degrees(p[..., 1] / m)
+        lon = self.lon0 + np.degrees(p[..., 0] / n)
+        alt = self.alt0 + np.broadcast_to(np.asarray(z, dtype=np.float64), lat.shape)
+        return np.stack([lat, lon, alt], -1)
+
+    def to_local(self, lla) -> np.ndarray:
+        """(lat, lon[, alt]) in degrees -> local metres (x east, y north)."""
+        m, n = self._radii()
+        q = np.asarray(lla, dtype=np.float64)
+        return np.stack([np.radians(q[..., 1] - self.lon0) * n,
+                         np.radians(q[..., 0] - self.lat0) * m], -1)
+
+
+def box_corners(xy, yaw, length, width) -> np.ndarray:
+    """Corners (N,4,2) of oriented boxes: front-left, front-right, rear-right, rear-left."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+    yaw = np.atleast_1d(np.asarray(yaw, dtype=np.float64))
+    hl = np.atleast_1d(np.asarray(length, dtype=np.float64)) / 2
+    hw = np.atleast_1d(np.asarray(width, dtype=np.float64)) / 2
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx = np.stack([hl, hl, -hl, -hl], -1)
+    ly = np.stack([hw, -hw, -hw, hw], -1)
+    x = xy[:, None, 0] + c[:, None] * lx - s[:, None] * ly
+    y = xy[:, None, 1] + s[:, None] * lx + c[:, None] * ly
+    return np.stack([x, y], -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test for pairs of convex quads a[i], b[i] (N,4,2) -> (N,) bool."""
+    def axes(q):
+        e = np.roll(q, -1, axis=1) - q
+        return np.stack([-e[..., 1], e[..., 0]], -1)[:, :2]  # two independent normals per box
+    ax = np.concatenate([axes(a), axes(b)], axis=1)  # (N,4,2)
+    pa = np.einsum("nkd,njd->nkj", ax, a)
+    pb = np.einsum("nkd,njd->nkj", ax, b)
+    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+    return ~sep.any(-1)
