@@ -161,6 +161,25 @@ class LaneTable:
         p = p + lat[..., None] * np.stack([-np.sin(h), np.cos(h)], -1)
         return p, h
 
+    def near(self, xy, radius: float):
+        """Every lane passing within `radius` of a point: arrays (lane, s, lateral)."""
+        xy = np.asarray(xy, float)
+        cand = self._candidates(xy, max(1, int(math.ceil(radius / INDEX_CELL))))
+        if cand.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        d = xy - self.pts[cand]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        lanes = self.lane_of_sample[cand]
+        order = np.lexsort((dist, lanes))
+        first = order[np.r_[True, lanes[order][1:] != lanes[order][:-1]]]
+        first = first[dist[first] < radius + SAMPLE_DS]
+        hd = self.heading[cand[first]]
+        along = d[first, 0] * np.cos(hd) + d[first, 1] * np.sin(hd)
+        lateral = np.cos(hd) * d[first, 1] - np.sin(hd) * d[first, 0]
+        s = np.clip(self.s[cand[first]] + along, 0, self.length[lanes[first]])
+        keep = np.abs(lateral) < radius
+        return lanes[first][keep], s[keep], lateral[keep]
+
     def localise(self, xy, heading: float | None = None, rings: int = 1):
         """Closest lane by highway-env's metric (|lateral| + distance past the ends + heading
         error), from the spatial index. Returns (lane, s, lateral, metric)."""
@@ -169,7 +188,15 @@ class LaneTable:
         while cand.size == 0 and rings < 64:
             rings *= 2
             cand = self._candidates(xy, rings)
+        if cand.size == 0:  # far outside the town: every sample is a candidate
+            cand = np.arange(len(self.pts))
+        # per lane, trust only its sample nearest to the point
         d = xy - self.pts[cand]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        lanes = self.lane_of_sample[cand]
+        order = np.lexsort((dist, lanes))
+        first = order[np.r_[True, lanes[order][1:] != lanes[order][:-1]]]
+        cand, d = cand[first], d[first]
         hd = self.heading[cand]
         t = np.stack([np.cos(hd), np.sin(hd)], -1)
         along = (d * t).sum(-1)
@@ -180,8 +207,7 @@ class LaneTable:
         metric = np.abs(lateral) + np.maximum(s - L, 0) + np.maximum(-s, 0)
         if heading is not None:
             metric = metric + np.abs(wrap_angle(heading - hd))
-        # the nearest sample per lane is the one to trust; pick the best of all
-        k = int(np.argmin(metric + 1e-3 * np.abs(along)))
+        k = int(np.argmin(metric))
         return int(lanes[k]), float(s[k]), float(lateral[k]), float(metric[k])
 
 
@@ -219,6 +245,7 @@ class Town:
     walk_edges: np.ndarray               # (E, 2) node pairs
     walk_edge_kind: np.ndarray           # 0 sidewalk, 1 crosswalk, 2 jaywalk
     walk_edge_light: np.ndarray          # crosswalk gate: light that must be red, -1
+    walk_edge_lines: list[np.ndarray]    # polyline of each walk edge, from its first node
     geo: GeoOrigin
     bounds: np.ndarray                   # (2, 2) min xy, max xy
 
@@ -334,7 +361,10 @@ class _Builder:
         for n in names:
             deg = len(incident[n])
             hw = max(L.roads[ri].lanes * LANE_WIDTH for ri in incident[n])
-            kind = self.node[n].kind if deg >= 3 or self.node[n].kind == "roundabout" else "bend"
+            counts = {L.roads[ri].lanes for ri in incident[n]}
+            # a degree-2 node is a bend, unless lanes merge there (then vehicles yield)
+            kind = self.node[n].kind if (deg >= 3 or self.node[n].kind == "roundabout") else (
+                "bend" if len(counts) == 1 else "yield")
             if deg < 2:
                 raise ValueError(f"{L.name}: node {n} is a dead end; every node needs >= 2 roads")
             self.kind[n] = kind
@@ -343,7 +373,7 @@ class _Builder:
                 self.clear[n] = self.box[n] + 4.0
             elif kind == "bend":
                 self.box[n] = hw
-                self.clear[n] = hw + 4.0
+                self.clear[n] = hw + 8.0
             else:
                 self.box[n] = hw + 1.0
                 self.clear[n] = self.box[n] + CROSSWALK_WIDTH + 0.5
@@ -391,8 +421,9 @@ class _Builder:
                                                    left, right, L.speed_limit)
                     else:
                         c, rad, ph0, ph1, ccw = hwenv.arc_through(p0, p1, bulge)
-                        # left of travel is towards the centre when turning counter-clockwise
-                        lane_r = rad + off if ccw else rad - off
+                        # right of travel (off < 0) is away from the centre when turning
+                        # counter-clockwise, towards it when turning clockwise
+                        lane_r = rad - off if ccw else rad + off
                         lane = hwenv.arc_lane(c, lane_r, ph0, ph1, ccw, LANE_WIDTH, left, right,
                                               L.speed_limit)
                     ids.append(self.add_lane(u, v, lane, road=dr, node_from=a, node_to=b, k=k))
@@ -457,7 +488,7 @@ class _Builder:
                             continue  # no U-turns
                         _, h_out = self._heading_start(ids_out[0])
                         turn = float(wrap_angle(h_out - h_in))
-                        if kind == "bend" or abs(turn) < math.radians(35):
+                        if len(self.in_lanes[n]) == 2 or abs(turn) < math.radians(35):
                             pairs = [(i, min(i, len(ids_out) - 1)) for i in range(len(ids_in))]
                         elif turn > 0:
                             pairs = [(0, 0)]
@@ -516,7 +547,7 @@ class _Builder:
         self.road_polys.append(_strip(circle(R), LANE_WIDTH / 2 + 0.3, LANE_WIDTH / 2 + 0.3))
         self.island = getattr(self, "island", []) + [circle(R - LANE_WIDTH / 2)]
         for k, (ang, dr_in, dr_out) in enumerate(roads):
-            exit_lane, entry_lane = ring_ids[2 * k - 1], ring_ids[2 * k]
+            exit_lane, entry_lane = ring_ids[2 * k - 1], ring_ids[(2 * k + 1) % len(ring_ids)]
             # entry: incoming lanes merge onto the ring at the entry node
             for lid in self.road_dirs[dr_in][3]:
                 p0, h0 = self._heading_end(lid)
@@ -565,10 +596,10 @@ class _Builder:
             fwd = np.array([math.cos(h), math.sin(h)])
             right = np.array([math.sin(h), -math.cos(h)])
             if L.light_style == "near":
-                pole = b + right * 1.0 - fwd * 0.5
+                pole = b + right * 1.8 - fwd * 0.5
             else:  # far side: across the junction, beyond the far crosswalk, right of the lane
                 pole = centre + fwd * (self.box[n] + CROSSWALK_WIDTH + 1.5) + right * (
-                    len(ids) * LANE_WIDTH + 1.0)
+                    len(ids) * LANE_WIDTH + 1.8)
             li = len(self.lights)
             self.lights.append(Light(jid, group, list(ids), np.stack([a, b]), h, pole,
                                      float(wrap_angle(h + math.pi))))
@@ -672,10 +703,13 @@ class _Builder:
                 nodes.append(np.asarray(xy, float))
             return node_id[key]
 
-        def add_edge(a, b, kind, gate=-1, poly=None):
+        lines = []
+
+        def add_edge(a, b, kind, gate=-1, poly=None, line=None):
             edges.append((a, b))
             kinds.append(kind)
             gates.append(gate)
+            lines.append(np.stack([nodes[a], nodes[b]]) if line is None else line)
             if poly is not None:
                 polys.append(poly)
 
@@ -700,12 +734,13 @@ class _Builder:
                 b = ends[(r.b, ri, side)] = nid((r.b, ri, side), line[-1])
                 polys.append(_strip(line, SIDEWALK_WIDTH / 2, SIDEWALK_WIDTH / 2))
                 if long_block:  # a jaywalking link across the middle of long blocks
-                    m = nid(("mid", ri, side), line[len(line) // 2])
+                    k = len(line) // 2
+                    m = nid(("mid", ri, side), line[k])
                     mids.append(m)
-                    add_edge(a, m, 0)
-                    add_edge(m, b, 0)
+                    add_edge(a, m, 0, line=line[:k + 1])
+                    add_edge(m, b, 0, line=line[k:])
                 else:
-                    add_edge(a, b, 0)
+                    add_edge(a, b, 0, line=line)
             if mids:
                 add_edge(mids[0], mids[1], 2)
         # corners and crosswalks around each node
@@ -730,8 +765,8 @@ class _Builder:
                 nxt_right = ends[(n, ri2, -out_left2)]
                 p0, p1 = nodes[left_end], nodes[nxt_right]
                 arc = self._corner_arc(centre, p0, p1)
-                add_edge(left_end, nxt_right, 0, poly=_strip(arc, SIDEWALK_WIDTH / 2,
-                                                             SIDEWALK_WIDTH / 2))
+                add_edge(left_end, nxt_right, 0, line=arc,
+                         poly=_strip(arc, SIDEWALK_WIDTH / 2, SIDEWALK_WIDTH / 2))
                 if self.kind[n] == "signal":
                     dr_in = next(d for d in self.in_lanes[n] if self.road_dirs[d][0] == ri)
                     li = self.approach_light[self.road_dirs[dr_in][3][0]]
@@ -740,6 +775,7 @@ class _Builder:
         self.walk_edges = np.asarray(edges, np.int64)
         self.walk_edge_kind = np.asarray(kinds, np.int64)
         self.walk_edge_light = np.asarray(gates, np.int64)
+        self.walk_edge_lines = lines
         self.sidewalk_polys = polys
 
     def _walk_s(self, n) -> float:
@@ -808,7 +844,7 @@ class _Builder:
         for _, a, b, ids in self.road_dirs:
             lane = self.lanes[ids[-1]]
             for s in np.arange(10.0, lane.length - 10.0, 25.0):
-                lat = -(LANE_WIDTH / 2 + 0.5)
+                lat = -(LANE_WIDTH / 2 + 1.6)
                 p = np.asarray(lane.position(s, lat))
                 kind = self.rng.random()
                 if kind < 0.7:
@@ -867,5 +903,5 @@ def build_town(layout: Layout) -> Town:
         crosswalk_light=b.crosswalk_light, road_polygons=b.road_polys,
         sidewalk_polygons=b.sidewalk_polys, buildings=b.buildings, props=b.props,
         walk_nodes=b.walk_nodes, walk_edges=b.walk_edges, walk_edge_kind=b.walk_edge_kind,
-        walk_edge_light=b.walk_edge_light, geo=GeoOrigin(*layout.geo),
+        walk_edge_light=b.walk_edge_light, walk_edge_lines=b.walk_edge_lines, geo=GeoOrigin(*layout.geo),
         bounds=np.stack([allp.min(0), allp.max(0)]))

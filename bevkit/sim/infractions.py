@@ -1,0 +1,138 @@
+"""Event and infraction detection for the ego, every step (SPEC 5).
+
+- collisions with vehicles, pedestrians and static objects (props, light poles, buildings);
+  the same other actor counts once per DEDUP_S seconds;
+- red-light running: the ego's reference point crosses a stop line whose light is red, moving
+  along the approach;
+- outside route lanes: distance driven more than OUTSIDE_M outside the route's lanes (or their
+  same-direction neighbours), or on a lane of the opposite direction, outside junctions;
+- route deviation: farther than DEVIATION_M from the dense route;
+- blocked: slower than BLOCKED_SPEED for `blocked_time_s` while not waiting at a red light or
+  behind a vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bevkit.geometry import box_corners, boxes_overlap, wrap_angle
+from bevkit.sim.town import RED, Town
+
+DEDUP_S = 5.0
+OUTSIDE_M = 1.3
+DEVIATION_M = 30.0
+BLOCKED_SPEED = 0.1
+PED_SCALE = 1.0
+
+
+def _segments_cross(p0, p1, a, b) -> bool:
+    def orient(p, q, r):
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+    o1, o2 = orient(p0, p1, a), orient(p0, p1, b)
+    o3, o4 = orient(a, b, p0), orient(a, b, p1)
+    return (o1 * o2 < 0) and (o3 * o4 < 0)
+
+
+def point_in_quads(p, quads: np.ndarray) -> np.ndarray:
+    """Is point p inside each convex quad (Z, 4, 2)?"""
+    if len(quads) == 0:
+        return np.zeros(0, bool)
+    e = np.roll(quads, -1, axis=1) - quads
+    r = p[None, None, :] - quads
+    cross = e[..., 0] * r[..., 1] - e[..., 1] * r[..., 0]
+    return (cross >= 0).all(-1) | (cross <= 0).all(-1)
+
+
+class InfractionMonitor:
+    def __init__(self, town: Town, blocked_time_s: float, dt: float = 0.1):
+        self.town = town
+        self.dt = dt
+        self.blocked_time_s = blocked_time_s
+        self.last_hit: dict[tuple[str, int], float] = {}
+        self.still_s = 0.0
+        self.outside_m = 0.0
+        self.driven_m = 0.0
+        st = town.props
+        self.static = np.concatenate([town.props, town.buildings]) if len(town.buildings) else st
+        self.static_corners = box_corners(self.static[:, :2], self.static[:, 4],
+                                          self.static[:, 2], self.static[:, 3])
+        self.static_r = np.hypot(self.static[:, 2], self.static[:, 3]) / 2
+
+    def affected_by_red(self, xy, yaw, light_state) -> bool:
+        """The red-light label: inside an active (red) stop zone of a lane it travels along."""
+        town = self.town
+        inside = point_in_quads(np.asarray(xy, float), town.stop_zones)
+        if not inside.any():
+            return False
+        for z in np.flatnonzero(inside):
+            lane = town.stop_zone_lane[z]
+            _, h = town.lanes.position(np.array([lane]), np.array([town.stop_zone_s[z, 1]]))
+            if light_state[town.stop_zone_light[z]] == RED and abs(
+                    wrap_angle(yaw - h[0])) < math.radians(60):
+                return True
+        return False
+
+    def check(self, t, prev_xy, xy, yaw, speed, length, width, traffic, peds, light_state,
+              route_lanes_allowed, dist_to_route, ego_lane, waiting) -> list[dict]:
+        town = self.town
+        events = []
+        ego = box_corners(xy, yaw, length, width)
+        # collisions
+        for kind, oxy, oyaw, olen, owid in (
+                ("collision_vehicle", traffic.xy, traffic.yaw, traffic.length, traffic.width),
+                ("collision_pedestrian", peds.xy, peds.yaw, peds.size[:, 0] * PED_SCALE,
+                 peds.size[:, 1] * PED_SCALE),
+                ("collision_static", self.static[:, :2], self.static[:, 4], self.static[:, 2],
+                 self.static[:, 3])):
+            if len(oxy) == 0:
+                continue
+            d = np.hypot(oxy[:, 0] - xy[0], oxy[:, 1] - xy[1])
+            near = np.flatnonzero(d < (np.hypot(olen, owid) + math.hypot(length, width)) / 2)
+            if near.size == 0:
+                continue
+            oc = box_corners(oxy[near], oyaw[near], olen[near], owid[near])
+            hit = near[boxes_overlap(np.repeat(ego, len(near), 0), oc)]
+            for k in hit:
+                key = (kind, int(k))
+                if t - self.last_hit.get(key, -1e9) >= DEDUP_S:
+                    events.append({"type": kind, "other": int(k), "t": round(t, 3)})
+                self.last_hit[key] = t
+        # red light: crossing a stop line of a red light, moving along its approach
+        for li, lt in enumerate(town.lights):
+            if light_state[li] != RED:
+                continue
+            if abs(wrap_angle(yaw - lt.heading)) > math.pi / 2:
+                continue
+            if _segments_cross(prev_xy, xy, lt.stop_line[0], lt.stop_line[1]):
+                events.append({"type": "red_light", "light": li, "t": round(t, 3)})
+        # outside route lanes (junctions excepted)
+        step_m = float(np.hypot(*(np.asarray(xy) - np.asarray(prev_xy))))
+        self.driven_m += step_m
+        in_junction = ego_lane >= 0 and (town.is_connector[ego_lane]
+                                         or town.road_of_lane[ego_lane] < 0)
+        if not in_junction:
+            lanes, s, lat = town.lanes.near(xy, 6.0)
+            allowed = np.isin(lanes, route_lanes_allowed)
+            excess = np.maximum(0, np.abs(lat[allowed]) - town.lanes.width[lanes[allowed]] / 2)
+            outside = excess.min() if excess.size else np.inf
+            opposite = False
+            if ego_lane >= 0 and ego_lane not in route_lanes_allowed:
+                h = town.lanes.position(np.array([ego_lane]), np.array([0.0]))[1][0]
+                opposite = abs(wrap_angle(yaw - h)) > math.pi / 2
+            if outside > OUTSIDE_M or opposite:
+                self.outside_m += step_m
+                events.append({"type": "outside_route_lanes", "m": round(step_m, 3),
+                               "t": round(t, 3)})
+        if dist_to_route > DEVIATION_M:
+            events.append({"type": "route_deviation", "t": round(t, 3)})
+        # blocked
+        if speed < BLOCKED_SPEED and not waiting:
+            self.still_s += self.dt
+        else:
+            self.still_s = 0.0
+        if self.still_s >= self.blocked_time_s:
+            events.append({"type": "blocked", "t": round(t, 3)})
+            self.still_s = 0.0
+        return events

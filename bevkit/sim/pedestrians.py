@@ -1,0 +1,91 @@
+"""Pedestrians on the town's walk graph (SPEC 5), vectorised.
+
+The walk graph's edges are sidewalks, crosswalks (gated: a walker starts across only while the
+light of the road being crossed is red) and mid-block links that only jaywalkers take. Each walker
+moves along its edge's polyline; at a node it picks another edge at random.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bevkit.sim.town import RED, Town
+
+SIDEWALK, CROSSWALK, JAYWALK = 0, 1, 2
+SHIRTS = np.array([[40, 40, 180], [180, 60, 40], [50, 160, 50], [200, 200, 200], [30, 30, 30],
+                   [40, 170, 220], [150, 60, 150], [90, 120, 160]], np.uint8)
+TROUSERS = np.array([[40, 40, 40], [120, 70, 30], [90, 90, 90], [30, 40, 80]], np.uint8)
+
+
+class Pedestrians:
+    def __init__(self, town: Town, n: int, rng: np.random.Generator, jaywalk_share: float):
+        self.town = town
+        self.rng = rng
+        lines = town.walk_edge_lines
+        seg = [np.linalg.norm(np.diff(ln, axis=0), axis=1) for ln in lines]
+        self.edge_len = np.array([s.sum() for s in seg])
+        # one global monotone arc-length array over all edges (edge e starts at base[e])
+        self.base = np.concatenate([[0.0], np.cumsum(self.edge_len + 1.0)])[:-1]
+        self.cum = np.concatenate([b + np.concatenate([[0.0], np.cumsum(s)])
+                                   for b, s in zip(self.base, seg)])
+        self.pts = np.concatenate(lines)
+        self.incident: list[list[tuple[int, int]]] = [[] for _ in range(len(town.walk_nodes))]
+        for e, (a, b) in enumerate(town.walk_edges):
+            self.incident[a].append((e, +1))
+            self.incident[b].append((e, -1))
+        sidewalks = np.flatnonzero(town.walk_edge_kind == SIDEWALK)
+        self.edge = rng.choice(sidewalks, size=n)
+        self.pos = rng.uniform(0, 1, n) * self.edge_len[self.edge]
+        self.dir = rng.choice([-1, 1], size=n)
+        self.speed_pref = rng.uniform(1.0, 1.6, n)
+        self.speed = self.speed_pref.copy()
+        self.jaywalker = rng.random(n) < jaywalk_share
+        self.height = rng.uniform(1.55, 1.95, n)
+        self.size = np.stack([rng.uniform(0.35, 0.5, n), rng.uniform(0.5, 0.7, n)], -1)
+        self.colour = np.stack([SHIRTS[rng.integers(0, len(SHIRTS), n)],
+                                TROUSERS[rng.integers(0, len(TROUSERS), n)]], 1)
+        self.update_pose()
+
+    def update_pose(self):
+        g = self.base[self.edge] + np.clip(self.pos, 0, self.edge_len[self.edge])
+        i = np.clip(np.searchsorted(self.cum, g, side="right") - 1, 0, len(self.cum) - 2)
+        w = np.clip((g - self.cum[i]) / np.maximum(self.cum[i + 1] - self.cum[i], 1e-9), 0, 1)
+        self.xy = self.pts[i] * (1 - w[:, None]) + self.pts[i + 1] * w[:, None]
+        d = self.pts[i + 1] - self.pts[i]
+        self.yaw = np.arctan2(d[:, 1], d[:, 0]) + np.where(self.dir > 0, 0.0, np.pi)
+
+    @property
+    def on_road(self) -> np.ndarray:
+        return self.town.walk_edge_kind[self.edge] != SIDEWALK
+
+    def step(self, dt: float, light_state: np.ndarray):
+        self.pos = self.pos + self.dir * self.speed * dt
+        done = np.flatnonzero((self.pos < 0) | (self.pos > self.edge_len[self.edge]))
+        for k in done:
+            e = self.edge[k]
+            node = self.town.walk_edges[e][1 if self.dir[k] > 0 else 0]
+            self._arrive(k, e, node, light_state)
+        waiting = self.speed == 0
+        for k in np.flatnonzero(waiting):  # waiting at a crosswalk for the walk signal
+            e = self.edge[k]
+            if light_state[self.town.walk_edge_light[e]] == RED:
+                self.speed[k] = self.speed_pref[k]
+        self.update_pose()
+
+    def _arrive(self, k, e_from, node, light_state):
+        town = self.town
+        options = [(e, d) for e, d in self.incident[node] if e != e_from]
+        weights = []
+        for e, _ in options:
+            kind = town.walk_edge_kind[e]
+            weights.append(1.0 if kind == SIDEWALK else 0.6 if kind == CROSSWALK else
+                           (3.0 if self.jaywalker[k] else 0.0))
+        weights = np.asarray(weights)
+        if not options or weights.sum() == 0:
+            options, weights = [(e_from, -self.dir[k])], np.ones(1)
+        e, d = options[self.rng.choice(len(options), p=weights / weights.sum())]
+        self.edge[k], self.dir[k] = e, d
+        self.pos[k] = 0.0 if d > 0 else self.edge_len[e]
+        gate = town.walk_edge_light[e]
+        self.speed[k] = 0.0 if (town.walk_edge_kind[e] == CROSSWALK and gate >= 0
+                                and light_state[gate] != RED) else self.speed_pref[k]

@@ -1,0 +1,334 @@
+"""NPC vehicles, vectorised in lane coordinates (SPEC 5).
+
+Each NPC lives on a lane of the town's highway-env network at arc length `s`; its world pose is
+the lane's geometry (`LaneTable.position`, sampled from highway-env's lanes). Longitudinal control
+is highway-env's IDM (same formula and constants, vectorised); lane changes follow MOBIL's
+safety and incentive rules on multi-lane roads. Junctions are entered under a grant: a connector
+may be entered only when its light (if any) allows it, no conflicting connector is held, the
+vehicle ahead on a diverging connector has moved on and the exit lane has room. That is how
+NPCs stop for red and yellow lights, yield at unsignalised junctions and roundabouts, and keep
+out of each other's way.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+
+from bevkit.geometry import box_corners, boxes_overlap
+from bevkit.sim.town import GREEN, RED, YELLOW, Town
+
+# highway-env's IDM constants (IDMVehicle), shared so both agree
+ACC_MAX = IDMVehicle.COMFORT_ACC_MAX           # 3.0
+DECEL_COMFORT = -IDMVehicle.COMFORT_ACC_MIN    # 5.0
+TIME_WANTED = IDMVehicle.TIME_WANTED           # 1.5
+DELTA = IDMVehicle.DELTA                       # 4.0
+MIN_GAP = 2.5            # bumper-to-bumper standstill gap [m] (highway-env: 5 m for 5 m cars)
+EMERGENCY_DECEL = 8.0
+TURN_SPEED = 5.0         # speed cap on turning connectors [m/s]
+GRANT_RANGE = 14.0       # a vehicle asks for its junction grant this close to the stop line
+KEY = 1.0e5              # sort key stride per lane
+KINDS = (  # name, share, length range, width range, height
+    ("car", 0.70, (4.0, 4.9), (1.75, 2.0), 1.5),
+    ("van", 0.15, (5.0, 5.6), (2.0, 2.1), 2.2),
+    ("truck", 0.10, (7.0, 9.0), (2.4, 2.55), 3.3),
+    ("bicycle", 0.05, (1.8, 1.9), (0.6, 0.7), 1.7),
+)
+PALETTE = np.array([[30, 30, 30], [230, 230, 230], [60, 60, 200], [200, 80, 40], [40, 140, 60],
+                    [150, 150, 150], [40, 180, 220], [120, 40, 120], [20, 60, 120],
+                    [200, 200, 60]], np.uint8)
+
+
+def idm_acceleration(v, v0, gap, dv, min_gap=MIN_GAP):
+    """highway-env's IDM, vectorised, with the gap measured bumper to bumper."""
+    v = np.maximum(v, 0.0)
+    free = ACC_MAX * (1.0 - np.power(v / np.maximum(v0, 1e-3), DELTA))
+    ab = ACC_MAX * DECEL_COMFORT
+    s_star = min_gap + np.maximum(0.0, v * TIME_WANTED + v * dv / (2 * math.sqrt(ab)))
+    return free - ACC_MAX * np.square(s_star / np.maximum(gap, 1e-2))
+
+
+@dataclass
+class Obstacles:
+    """Things on lanes that NPCs must not run into: (lane, s of its rear, speed)."""
+
+    lane: np.ndarray
+    s: np.ndarray
+    speed: np.ndarray
+
+    @staticmethod
+    def empty():
+        return Obstacles(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+
+
+class Traffic:
+    def __init__(self, town: Town, n: int, rng: np.random.Generator, avoid_xy=None):
+        self.town = town
+        self.rng = rng
+        T = town.lanes
+        self.cap = self._speed_caps()
+        kinds = rng.choice(len(KINDS), size=n, p=[k[1] for k in KINDS])
+        self.kind = kinds.astype(np.int64)
+        self.length = np.array([rng.uniform(*KINDS[k][2]) for k in kinds])
+        self.width = np.array([rng.uniform(*KINDS[k][3]) for k in kinds])
+        self.height = np.array([KINDS[k][4] for k in kinds], float)
+        self.colour = PALETTE[rng.integers(0, len(PALETTE), n)]
+        self.v0 = np.where(self.kind == 3, 4.5, rng.uniform(0.8, 1.0, n) * T.speed_limit.max())
+        self.lane, self.s = self._spawn(n, avoid_xy)
+        self.speed = rng.uniform(0.3, 0.6, n) * np.minimum(self.v0, self.cap[self.lane])
+        self.next = np.array([self._choose_next(l) for l in self.lane], np.int64).reshape(n)
+        self.granted = np.zeros(n, bool)
+        self.lat = np.zeros(n)
+        self.accel = np.zeros(n)
+        self.collision_pairs: set[tuple[int, int]] = set()
+        self.collisions = 0
+        self._lc_phase = rng.integers(0, 10, n)
+        self._step_i = 0
+        self.update_pose()
+
+    # -- setup ---------------------------------------------------------------------------------
+    def _speed_caps(self) -> np.ndarray:
+        T, town = self.town.lanes, self.town
+        cap = T.speed_limit.copy()
+        for i in range(len(T)):
+            h = T.heading[T.offsets[i]:T.offsets[i + 1]]
+            turn = abs(float(np.angle(np.exp(1j * (h[-1] - h[0])))))
+            if town.is_connector[i] and turn > math.radians(30):
+                cap[i] = min(cap[i], TURN_SPEED)
+            if town.road_of_lane[i] < 0 and not town.is_connector[i]:
+                cap[i] = min(cap[i], 6.0)  # roundabout ring and bends
+        return cap
+
+    def _spawn(self, n, avoid_xy):
+        town, T = self.town, self.town.lanes
+        roads = np.flatnonzero(town.road_of_lane >= 0)
+        w = T.length[roads] / T.length[roads].sum()
+        lanes, ss = [], []
+        tries = 0
+        while len(lanes) < n:
+            tries += 1
+            if tries > 200 * max(n, 1):
+                raise ValueError(f"{town.name}: could not place {n} vehicles; lower the density")
+            l = int(self.rng.choice(roads, p=w))
+            L = T.length[l]
+            if L < 16:
+                continue
+            s = float(self.rng.uniform(6.0, L - 10.0))
+            if any(ll == l and abs(sv - s) < 14.0 for ll, sv in zip(lanes, ss)):
+                continue
+            if avoid_xy is not None:
+                p, _ = T.position(np.array([l]), np.array([s]))
+                if np.linalg.norm(p[0] - avoid_xy) < 20.0:
+                    continue
+            lanes.append(l)
+            ss.append(s)
+        return np.asarray(lanes, np.int64).reshape(n), np.asarray(ss, float).reshape(n)
+
+    def _choose_next(self, lane: int) -> int:
+        succ = self.town.successors[lane]
+        return int(succ[self.rng.integers(len(succ))]) if len(succ) > 1 else int(succ[0])
+
+    # -- per step ------------------------------------------------------------------------------
+    def update_pose(self):
+        p, h = self.town.lanes.position(self.lane, self.s, self.lat)
+        self.xy, self.yaw = p, h
+
+    @staticmethod
+    def _first_blocker(keys, lane, s_from):
+        """Index into the sorted blocker arrays of the first blocker on `lane` beyond `s_from`."""
+        if len(keys) == 0:
+            return np.zeros(len(lane), np.int64), np.zeros(len(lane), bool)
+        i = np.searchsorted(keys, lane * KEY + s_from + 50.0, side="right")
+        inside = i < len(keys)
+        i = np.minimum(i, len(keys) - 1)
+        return i, inside & (np.floor(keys[i] / KEY) == lane)
+
+    def step(self, dt: float, light_state: np.ndarray, extra: Obstacles,
+             ego_lane: int = -1, ego_next: int = -1):
+        town, T = self.town, self.town.lanes
+        n = len(self.s)
+        if n == 0:
+            return
+        L = self.length
+        # 1. blockers: every vehicle's rear, plus the ego and pedestrians on the road
+        b_lane = np.concatenate([self.lane, extra.lane])
+        b_s = np.concatenate([self.s - L / 2, extra.s])
+        b_v = np.concatenate([self.speed, extra.speed])
+        keys = b_lane * KEY + b_s + 50.0
+        order = np.argsort(keys, kind="stable")
+        keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
+        front = self.s + L / 2
+        gap = np.full(n, 1e3)
+        dv = np.zeros(n)
+        i, ok = self._first_blocker(keys, self.lane, self.s - L / 2 + 1e-6)
+        g = b_s[i] - front
+        use = ok & (g < gap) & (g > -L)
+        gap = np.where(use, g, gap)
+        dv = np.where(use, self.speed - b_v[i], dv)
+        rem = T.length[self.lane] - front
+        nxt = self.next
+        i, ok = self._first_blocker(keys, nxt, -1e3)
+        g = rem + b_s[i]
+        use = ok & (g < gap)
+        gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
+        # and one lane further when the next one is a short connector
+        nn = np.array([town.successors[k][0] for k in nxt])
+        i, ok = self._first_blocker(keys, nn, -1e3)
+        g = rem + T.length[nxt] + b_s[i]
+        use = ok & (g < gap)
+        gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
+
+        # vehicles finishing a connector block others heading into the lane they merge into
+        for m in np.flatnonzero(town.is_connector[self.lane]
+                                & (self.s > T.length[self.lane] - 12.0)):
+            dst = town.successors[self.lane[m]][0]
+            rear = self.s[m] - L[m] / 2 - T.length[self.lane[m]]
+            j = (nxt == dst) & (self.lane != self.lane[m])
+            g = rem + rear
+            use = j & (g < gap)
+            gap, dv = np.where(use, g, gap), np.where(use, self.speed - self.speed[m], dv)
+
+        # vehicles that just took a diverging connector still lead those behind them
+        for m in np.flatnonzero(town.is_connector[self.lane] & (self.s < L + 5.0)):
+            src = town.predecessors[self.lane[m]][0]
+            j = (self.lane == src) & (nxt != self.lane[m])
+            g = rem + self.s[m] - L[m] / 2
+            use = j & (g < gap)
+            gap, dv = np.where(use, g, gap), np.where(use, self.speed - self.speed[m], dv)
+
+        # 2. junction grants
+        self._grants(rem, light_state, b_lane, b_s, ego_lane, ego_next)
+        stop = town.is_connector[nxt] & ~self.granted
+        g_stop = np.where(stop, rem - 0.5, 1e3)
+
+        # 3. IDM towards the tighter of the leader and the stop line
+        v0 = np.minimum(self.v0, self.cap[self.lane])
+        v0 = np.minimum(v0, self.cap[nxt] + np.maximum(rem, 0) * 0.35)
+        a = np.minimum(idm_acceleration(self.speed, v0, gap, dv),
+                       idm_acceleration(self.speed, v0, g_stop, self.speed))
+        a = np.clip(a, -EMERGENCY_DECEL, ACC_MAX)
+        self.accel = a
+        self.speed = np.maximum(0.0, self.speed + a * dt)
+        self.s = self.s + self.speed * dt
+        self.lat = np.sign(self.lat) * np.maximum(0.0, np.abs(self.lat) - 1.2 * dt)
+
+        # 4. lane transitions
+        over = self.s > T.length[self.lane]
+        for k in np.flatnonzero(over):
+            while self.s[k] > T.length[self.lane[k]]:
+                self.s[k] -= T.length[self.lane[k]]
+                self.lane[k] = self.next[k]
+                self.next[k] = self._choose_next(self.lane[k])
+                self.granted[k] = False
+        # 5. lane changes, a tenth of the fleet per step
+        self._step_i += 1
+        self._lane_changes(keys, b_s, b_v, b_lane)
+        self.update_pose()
+        self._count_collisions()
+
+    def _holders(self, ego_lane, ego_next):
+        """Lanes currently held: occupied connectors/ring lanes, granted connectors."""
+        town, T = self.town, self.town.lanes
+        held = np.zeros(len(T), np.int64)
+        np.add.at(held, self.lane, 1)
+        np.add.at(held, self.next[self.granted], 1)
+        # vehicles about to leave a ring arc hold the lane they continue into
+        rem = T.length[self.lane] - self.s
+        soon = (town.road_of_lane[self.lane] < 0) & ~town.is_connector[self.lane] & (rem < 30)
+        np.add.at(held, self.next[soon], 1)
+        if ego_lane >= 0:
+            held[ego_lane] += 1
+            if ego_next >= 0:
+                held[ego_next] += 1
+        return held
+
+    def _grants(self, rem, light_state, b_lane, b_s, ego_lane, ego_next):
+        town = self.town
+        nxt = self.next
+        # revoke a grant not yet used when the light turned and stopping is comfortable
+        li = town.light_of_lane[self.lane]
+        lstate = np.where(li >= 0, light_state[np.maximum(li, 0)], GREEN)
+        can_stop = rem > self.speed ** 2 / (2 * 3.0) + 1.0
+        self.granted &= ~((lstate != GREEN) & can_stop & (li >= 0))
+        want = town.is_connector[nxt] & ~self.granted & (rem < np.maximum(GRANT_RANGE,
+                                                                          self.speed * 2.5))
+        if not want.any():
+            return
+        held = self._holders(ego_lane, ego_next)
+        for k in np.flatnonzero(want)[np.argsort(rem[want], kind="stable")]:
+            c = nxt[k]
+            if li[k] >= 0:
+                st = lstate[k]
+                if st == RED or (st == YELLOW and can_stop[k]):
+                    continue
+            conf = town.conflicts[c]
+            if conf.size and held[conf].any():
+                continue
+            sib = town.siblings[c]
+            if sib.size:
+                on_sib = np.isin(self.lane, sib) & (self.s < self.length + 3.0)
+                if on_sib.any():
+                    continue
+            dst = town.successors[c][0]
+            on_dst = (b_lane == dst) & (b_s < self.length[k] + 4.0)
+            on_c = (self.lane == c) & (self.s > town.lanes.length[c] - 2.0)
+            if on_dst.any() or on_c.any():
+                continue
+            self.granted[k] = True
+            held[c] += 1
+
+    def _lane_changes(self, keys, b_s, b_v, b_lane):
+        town, T = self.town, self.town.lanes
+        cand = np.flatnonzero((self._lc_phase == self._step_i % 10)
+                              & (town.road_of_lane[self.lane] >= 0)
+                              & (self.s > 10) & (self.s < T.length[self.lane] - 35)
+                              & (np.abs(self.lat) < 0.1) & (self.kind != 3))
+        for k in cand:
+            for target, sign in ((town.left_of[self.lane[k]], 1.0),
+                                 (town.right_of[self.lane[k]], -1.0)):
+                if target < 0:
+                    continue
+                s_t = self.s[k] * T.length[target] / T.length[self.lane[k]]
+                on = b_lane == target
+                rel = b_s[on] - s_t
+                ahead = rel[rel > -self.length[k] / 2]
+                behind_mask = rel <= -self.length[k] / 2
+                gap_ahead = ahead.min() - self.length[k] / 2 if ahead.size else 1e3
+                if behind_mask.any():
+                    j = np.argmax(np.where(behind_mask, rel, -1e9))
+                    gap_behind = -rel[j] - self.length[k] / 2 - 5.0
+                    v_behind = b_v[on][j]
+                else:
+                    gap_behind, v_behind = 1e3, 0.0
+                if gap_ahead < 10 or gap_behind < 4 + v_behind * 1.0:
+                    continue  # MOBIL safety: the new follower must not brake hard
+                v0 = min(self.v0[k], self.cap[target])
+                gain = (idm_acceleration(self.speed[k], v0, gap_ahead, 0.0)
+                        - self.accel[k]) + (0.1 if sign < 0 else -0.1)  # keep-right bias
+                if gain > 0.4:
+                    self.lane[k] = target
+                    self.s[k] = s_t
+                    self.lat[k] = -sign * 3.5
+                    self.next[k] = self._choose_next(target)
+                    self.granted[k] = False
+                    break
+
+    def _count_collisions(self):
+        n = len(self.s)
+        if n < 2:
+            return
+        d = self.xy[:, None, :] - self.xy[None, :, :]
+        r = (self.length[:, None] + self.length[None, :]) / 2
+        i, j = np.nonzero(np.triu((d ** 2).sum(-1) < r ** 2, 1))
+        if i.size == 0:
+            self.collision_pairs = set()
+            return
+        ci = box_corners(self.xy[i], self.yaw[i], self.length[i], self.width[i])
+        cj = box_corners(self.xy[j], self.yaw[j], self.length[j], self.width[j])
+        hit = boxes_overlap(ci, cj)
+        now = {(int(a), int(b)) for a, b in zip(i[hit], j[hit])}
+        self.collisions += len(now - self.collision_pairs)
+        self.collision_pairs = now

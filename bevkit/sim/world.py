@@ -1,0 +1,230 @@
+"""The world step (SPEC 5): town, lights, NPC traffic, pedestrians, the ego, its route, sensors
+and infractions, at 10 Hz. Same seed, same bytes out."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+from highway_env.road.road import Road as HighwayRoad
+
+from bevkit import BevkitError
+from bevkit.config import Config, get_config
+from bevkit.geometry import wrap_angle
+from bevkit.sim.ego import EgoVehicle, Control
+from bevkit.sim.infractions import InfractionMonitor
+from bevkit.sim.layouts import get_town
+from bevkit.sim.lights import LightCycles
+from bevkit.sim.pedestrians import Pedestrians
+from bevkit.sim.routes import Route, make_route, plan_lanes, random_goal
+from bevkit.sim.sensors import Sensors, targets_in_ego
+from bevkit.sim.state import Snapshot
+from bevkit.sim.traffic import Obstacles, Traffic
+from bevkit.sim.town import RED
+
+ROUTE_AHEAD_M = 80
+ENDLESS_START_M = 1000.0
+ENDLESS_EXTEND_BELOW_M = 100.0   # keeps the 80 m route channel full (SPEC 6 says 10 points)
+N_TARGETS = 5
+
+
+def resolve_density(town, cfg: Config, rng, training: bool) -> tuple[int, int]:
+    lo, hi, ev = town.layout.vehicles
+    plo, phi, pev = town.layout.pedestrians
+    nv = cfg.sim.vehicles if cfg.sim.vehicles >= 0 else (
+        int(rng.integers(lo, hi + 1)) if training else ev)
+    npd = cfg.sim.pedestrians if cfg.sim.pedestrians >= 0 else (
+        int(rng.integers(plo, phi + 1)) if training else pev)
+    cap_v = int(town.lanes.length[town.road_of_lane >= 0].sum() / 40.0)
+    cap_p = int(sum(np.linalg.norm(np.diff(ln, axis=0), axis=1).sum()
+                    for ln in town.walk_edge_lines) / 2.0)
+    if cfg.sim.vehicles < -1 or cfg.sim.pedestrians < -1:
+        raise BevkitError("densities must be >= 0 (or -1 for the town's default)")
+    if nv > cap_v:
+        raise BevkitError(f"{town.name} holds at most {cap_v} vehicles (one per 40 m of lane); "
+                          f"asked for {nv}. Lower sim.vehicles")
+    if npd > cap_p:
+        raise BevkitError(f"{town.name} holds at most {cap_p} pedestrians; asked for {npd}. "
+                          "Lower sim.pedestrians")
+    return nv, npd
+
+
+class World:
+    def __init__(self, town: str, cfg: Config | None = None, seed: int = 0,
+                 training: bool = False, route_mode: str | None = None):
+        self.cfg = cfg or get_config("cpu")
+        self.town = get_town(town)
+        self.training = training
+        self.route_mode = route_mode or self.cfg.sim.route_mode
+        if self.route_mode not in ("endless", "route"):
+            raise BevkitError(f"unknown route mode '{self.route_mode}'; use endless or route")
+        self.lights = LightCycles(self.town)
+        self.reset(seed)
+
+    # -- episode -------------------------------------------------------------------------------
+    def reset(self, seed: int):
+        cfg, town = self.cfg, self.town
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.t = 0.0
+        self.dt = cfg.sim.dt
+        nv, npd = resolve_density(town, cfg, self.rng, self.training)
+        # ego start: a random road lane, away from its ends
+        roads = np.flatnonzero((town.road_of_lane >= 0) & (town.lanes.length > 30))
+        lane = int(self.rng.choice(roads))
+        s = float(self.rng.uniform(5.0, town.lanes.length[lane] - 20.0))
+        p, h = town.lanes.position(np.array([lane]), np.array([s]))
+        road = HighwayRoad(network=town.network, vehicles=[], np_random=None)
+        self.ego = EgoVehicle(road, p[0].copy(), float(h[0]), 0.0, self._localise)
+        self.ego.lane_id = lane
+        road.vehicles.append(self.ego)
+        if self.route_mode == "endless":
+            self.route = make_route(town, self.rng, lane, s, ENDLESS_START_M)
+        else:
+            lo, hi = cfg.sim.route_length_m
+            self.route = make_route(town, self.rng, lane, s, float(self.rng.uniform(lo, hi)))
+            self.route.points = self.route.points[: int(hi)]
+            self.route.lanes = self.route.lanes[: len(self.route.points)]
+            keep = self.route.target_index < len(self.route.points)
+            self.route.target_index = self.route.target_index[keep]
+            self.route.targets = self.route.points[self.route.target_index]
+        self.progress = 0            # index of the last passed dense route point
+        self.traffic = Traffic(town, nv, self.rng, avoid_xy=p[0])
+        self.peds = Pedestrians(town, npd, self.rng, cfg.sim.jaywalk_share)
+        self.sensors = Sensors(town.geo, cfg.sim.gnss_sigma_m, self.rng)
+        self.monitor = InfractionMonitor(town, cfg.sim.blocked_time_s, self.dt)
+        self.light_state = self.lights.state(self.t)
+        self.events: list[dict] = []
+        self.reading = self.sensors.read(self.ego.position, self.ego.heading, 0.0, self.dt)
+        return self
+
+    def _localise(self, xy, heading):
+        lane, _, _, _ = self.town.lanes.localise(xy, heading)
+        return lane
+
+    # -- step ----------------------------------------------------------------------------------
+    def step(self, control: Control) -> list[dict]:
+        town = self.town
+        prev = self.ego.position.copy()
+        self.ego.apply(control, self.dt, self.cfg.sim.substeps)
+        self.t = round(self.t + self.dt, 6)
+        self.light_state = self.lights.state(self.t)
+        self.peds.step(self.dt, self.light_state)
+        self.traffic.step(self.dt, self.light_state, self._obstacles(),
+                          ego_lane=self.ego.lane_id if self._ego_in_junction() else -1)
+        self._advance_route()
+        d_route = self.distance_to_route()
+        events = self.monitor.check(
+            self.t, prev, self.ego.position, self.ego.heading, self.ego.speed,
+            self.ego.LENGTH, self.ego.WIDTH, self.traffic, self.peds, self.light_state,
+            self._allowed_lanes(), d_route, self.ego.lane_id, self._waiting())
+        self.events = events
+        self.reading = self.sensors.read(self.ego.position, self.ego.heading, self.ego.speed,
+                                         self.dt)
+        return events
+
+    def _ego_in_junction(self) -> bool:
+        lane = self.ego.lane_id
+        return lane >= 0 and bool(self.town.is_connector[lane])
+
+    def _obstacles(self) -> Obstacles:
+        """The ego and pedestrians on the road, as lane obstacles for NPCs."""
+        T = self.town.lanes
+        lanes, ss, vs = [], [], []
+        ln, s, lat = T.near(self.ego.position, 2.5)
+        for l, sv, la in zip(ln, s, lat):
+            _, h = T.position(np.array([l]), np.array([sv]))
+            if abs(wrap_angle(self.ego.heading - h[0])) < math.pi / 2:
+                lanes.append(l)
+                ss.append(sv - self.ego.LENGTH / 2)
+                vs.append(self.ego.speed)
+        for k in np.flatnonzero(self.peds.on_road):
+            ln, s, lat = T.near(self.peds.xy[k], 2.6)
+            lanes += list(ln)
+            ss += list(s - 1.0)
+            vs += [0.0] * len(ln)
+        # pedestrians about to step off the kerb onto a crosswalk are treated the same
+        return Obstacles(np.asarray(lanes, np.int64), np.asarray(ss, float),
+                         np.asarray(vs, float))
+
+    def _advance_route(self):
+        r = self.route
+        if self.route_mode == "endless" and len(r.points) - self.progress < ENDLESS_EXTEND_BELOW_M:
+            last = r.lane_seq[-1]
+            goal = random_goal(self.town, self.rng, last)
+            r.extend(plan_lanes(self.town, last, goal))
+        lo, hi = self.progress, min(len(r.points), self.progress + 40)
+        d = np.hypot(*(r.points[lo:hi] - self.ego.position).T)
+        if d.size:
+            k = int(np.argmin(d))
+            if d[k] < 4.0:
+                self.progress = lo + k
+
+    def distance_to_route(self) -> float:
+        r = self.route
+        lo, hi = max(0, self.progress - 5), min(len(r.points), self.progress + 40)
+        return float(np.hypot(*(r.points[lo:hi] - self.ego.position).T).min())
+
+    def _allowed_lanes(self) -> np.ndarray:
+        r = self.route
+        lanes = np.unique(r.lanes[max(0, self.progress - 20): self.progress + 60])
+        side = np.concatenate([self.town.left_of[lanes], self.town.right_of[lanes]])
+        return np.unique(np.concatenate([lanes, side[side >= 0]]))
+
+    def _waiting(self) -> bool:
+        """Legitimately stopped: at a red light, or behind a vehicle or pedestrian."""
+        if self.monitor.affected_by_red(self.ego.position, self.ego.heading, self.light_state):
+            return True
+        c, s = math.cos(self.ego.heading), math.sin(self.ego.heading)
+        for xy in (self.traffic.xy, self.peds.xy):
+            if len(xy) == 0:
+                continue
+            d = xy - self.ego.position
+            ahead = d[:, 0] * c + d[:, 1] * s
+            side = -d[:, 0] * s + d[:, 1] * c
+            if ((ahead > 0) & (ahead < 12) & (np.abs(side) < 2.5)).any():
+                return True
+        return False
+
+    # -- observations --------------------------------------------------------------------------
+    @property
+    def route_completed_m(self) -> float:
+        return float(self.progress)
+
+    def affected_by_red(self) -> bool:
+        return self.monitor.affected_by_red(self.ego.position, self.ego.heading,
+                                            self.light_state)
+
+    def next_targets(self, n: int = N_TARGETS):
+        """Next n sparse targets: local xy, GNSS, and ego-relative from GNSS + compass."""
+        r = self.route
+        ahead = np.flatnonzero(r.target_index > self.progress)[:n]
+        local = r.targets[ahead]
+        while len(local) < n:  # pad with the last one (route mode near the goal)
+            local = np.concatenate([local, r.points[-1:]]) if len(local) == 0 else np.concatenate(
+                [local, local[-1:]])
+        gnss = self.town.geo.to_gnss(local)
+        rel = targets_in_ego(self.town.geo, gnss, self.reading["gnss"], self.reading["compass"])
+        return local, gnss, rel
+
+    def snapshot(self) -> Snapshot:
+        tr, pd, r = self.traffic, self.peds, self.route
+        return Snapshot(
+            t=self.t, ego_xy=self.ego.position.copy(), ego_yaw=float(self.ego.heading),
+            ego_speed=float(self.ego.speed), ego_size=np.array([self.ego.LENGTH, self.ego.WIDTH]),
+            veh_xy=tr.xy.copy(), veh_yaw=tr.yaw.copy(),
+            veh_size=np.stack([tr.length, tr.width], -1), veh_height=tr.height.copy(),
+            veh_colour=tr.colour.copy(), veh_kind=tr.kind.copy(), veh_speed=tr.speed.copy(),
+            veh_braking=tr.accel < -0.5, ped_xy=pd.xy.copy(), ped_yaw=pd.yaw.copy(),
+            ped_size=pd.size.copy(), ped_height=pd.height.copy(), ped_colour=pd.colour.copy(),
+            light_state=self.light_state.copy(),
+            route_xy=r.points[self.progress: self.progress + ROUTE_AHEAD_M + 1].copy(),
+            affected_by_red=self.affected_by_red())
+
+    def state_hash(self) -> str:
+        h = hashlib.sha256()
+        for a in (self.ego.position, np.array([self.ego.heading, self.ego.speed]),
+                  self.traffic.xy, self.traffic.speed, self.peds.xy, self.light_state):
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        return h.hexdigest()

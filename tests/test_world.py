@@ -1,0 +1,201 @@
+"""Simulator behaviour: towns, fast path vs highway-env, lights, determinism, infractions."""
+
+import math
+
+import numpy as np
+import pytest
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.road.road import Road
+from highway_env.road.lane import PolyLaneFixedWidth
+
+from bevkit import BevkitError
+from bevkit.config import get_config
+from bevkit.sim.ego import Control
+from bevkit.sim.follower import RouteFollower
+from bevkit.sim.layouts import TOWNS, get_town, parse_towns
+from bevkit.sim.lights import LightCycles
+from bevkit.sim.town import GREEN, RED, YELLOW
+from bevkit.sim.traffic import idm_acceleration
+from bevkit.sim.world import World
+
+
+def tiny(**over):
+    return get_config("tiny", [f"sim.{k}={v}" for k, v in over.items()])
+
+
+@pytest.mark.parametrize("name", TOWNS)
+def test_town_is_a_connected_highway_env_network(name):
+    town = get_town(name)
+    s = town.summary()
+    assert 300 <= max(s["area_m"]) <= 2000
+    assert s["signalised_approaches"] > 0 and s["junctions"] > 0
+    assert len(town.network.lanes_list()) == len(town.lanes)
+    # every lane can reach every other, changing lanes where needed (no dead ends, no sinks)
+    seen, todo = {0}, [0]
+    while todo:
+        i = todo.pop()
+        for j in list(town.successors[i]) + [int(town.left_of[i]), int(town.right_of[i])]:
+            if j < 0:
+                continue
+            if j not in seen:
+                seen.add(j)
+                todo.append(j)
+    assert len(seen) == len(town.lanes)
+    assert {m.kind for m in town.markings} >= {"solid", "broken"}
+    assert town.light_style == ("near" if name in ("Town01", "Town02") else "far")
+
+
+def test_town_features():
+    assert get_town("Town03").summary()["roundabouts"] == 1
+    assert get_town("Town06").summary()["junctions"] <= 6
+    assert any(len(get_town("Town05").network.graph[u][v]) == 2
+               for u in get_town("Town05").network.graph for v in get_town("Town05").network.graph[u])
+
+
+def test_fast_path_agrees_with_highway_env():
+    town = get_town("Town03")
+    T = town.lanes
+    rng = np.random.default_rng(0)
+    lanes = rng.integers(0, len(T), 300)
+    s = rng.uniform(0, 1, 300) * T.length[lanes]
+    lat = rng.uniform(-1.5, 1.5, 300)
+    p, h = T.position(lanes, s, lat)
+    for k in range(300):
+        lane = town.network.get_lane(T.index[lanes[k]])
+        # highway-env's poly lanes hold their heading per 1 m piece, so off-centre points
+        # are compared on straight and circular lanes only
+        if not isinstance(lane, PolyLaneFixedWidth):
+            np.testing.assert_allclose(p[k], lane.position(s[k], lat[k]), atol=0.01)
+        c, _ = T.position(lanes[k:k + 1], s[k:k + 1])
+        np.testing.assert_allclose(c[0], lane.position(s[k], 0.0), atol=0.03)
+    # closest-lane answers: same lane as highway-env's global scan, or an equally close one
+    pts = p[:60] + rng.normal(0, 0.3, (60, 2))
+    for k in range(60):
+        ours, *_ = T.localise(pts[k], h[k])
+        theirs = T.id_of[town.network.get_closest_lane_index(pts[k], h[k])]
+        d_ours = town.network.get_lane(T.index[ours]).distance_with_heading(pts[k], h[k])
+        d_theirs = town.network.get_lane(T.index[theirs]).distance_with_heading(pts[k], h[k])
+        assert d_ours == pytest.approx(d_theirs, abs=0.05)
+
+
+def test_idm_matches_highway_env():
+    town = get_town("Town01")
+    road = Road(network=town.network, vehicles=[], np_random=np.random.RandomState(0))
+    idx = town.lanes.index[0]
+    for v_ego, v_front, gap in [(5.0, 3.0, 20.0), (8.0, 8.0, 40.0), (2.0, 0.0, 6.0)]:
+        ego = IDMVehicle.make_on_lane(road, idx, 10.0, v_ego)
+        ego.target_speed = 8.0
+        front = IDMVehicle.make_on_lane(road, idx, 10.0 + gap + 5.0, v_front)
+        theirs = ego.acceleration(ego, front)
+        # highway-env measures centre to centre with a 10 m wanted distance for 5 m cars;
+        # bevkit feeds the same formula bumper gaps with its own standstill gap
+        ours = idm_acceleration(np.array([v_ego]), np.array([min(8.0, ego.lane.speed_limit)]),
+                                np.array([gap + 5.0]), np.array([v_ego - v_front]),
+                                min_gap=IDMVehicle.DISTANCE_WANTED)
+        assert ours[0] == pytest.approx(theirs, rel=1e-6)
+
+
+def test_light_cycle():
+    town = get_town("Town01")
+    lc = LightCycles(town)
+    states = np.array([lc.state(t) for t in np.arange(0, 120, 0.1)])
+    j0 = [i for i, lt in enumerate(town.lights) if lt.junction == town.lights[0].junction]
+    groups = [town.lights[i].group for i in j0]
+    for t_states in states:
+        greenish = {g for i, g in zip(j0, groups) if t_states[i] != RED}
+        assert len(greenish) <= 1  # conflicting groups are never green or yellow together
+    runs = np.diff(np.flatnonzero(np.diff(states[:, 0] == YELLOW) != 0))
+    assert np.isclose(runs[::2] if states[0, 0] != YELLOW else runs[1::2], 30).any()  # 3 s
+    assert set(np.unique(states)) == {GREEN, YELLOW, RED}
+    offsets = {town.junctions[k].offset_s for k in range(len(town.junctions))}
+    assert len(offsets) > 1
+
+
+def test_same_seed_same_state_hash():
+    def run(seed):
+        w = World("Town02", tiny(), seed=seed)
+        f = RouteFollower()
+        for _ in range(300):
+            w.step(f(w))
+        return w.state_hash()
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+def test_bad_inputs():
+    with pytest.raises(BevkitError, match="unknown town"):
+        World("Town99", tiny())
+    with pytest.raises(BevkitError, match="at most"):
+        World("Town02", tiny(vehicles=100000))
+    with pytest.raises(BevkitError, match=">= 0"):
+        World("Town02", tiny(vehicles=-5))
+    with pytest.raises(BevkitError, match="unknown town"):
+        parse_towns("Town01-Town09")
+    assert parse_towns("Town02-Town04") == ["Town02", "Town03", "Town04"]
+
+
+def _drive_until(world, control_fn, steps):
+    events = []
+    for _ in range(steps):
+        events += world.step(control_fn(world))
+    return events
+
+
+def test_scripted_vehicle_collision_detected_once():
+    w = World("Town06", tiny(vehicles=1, pedestrians=0), seed=1)
+    tr = w.traffic
+    # park the NPC 15 m ahead of the ego on the ego's lane and freeze it there
+    lane, s, _, _ = w.town.lanes.localise(w.ego.position, w.ego.heading)
+    tr.lane[0], tr.s[0], tr.speed[0], tr.v0[0] = lane, min(s + 15, w.town.lanes.length[lane] - 1), 0, 0
+    tr.update_pose()
+    events = _drive_until(w, lambda _: Control(0.0, 0.6, 0.0), 40)
+    hits = [e for e in events if e["type"] == "collision_vehicle"]
+    assert len(hits) == 1
+
+
+def test_red_light_run_and_label():
+    w = World("Town01", tiny(vehicles=0, pedestrians=0), seed=0)
+    town = w.town
+    lt_i = 0
+    lt = town.lights[lt_i]
+    lane = lt.approach_lanes[0]
+    L = town.lanes.length[lane]
+    p, h = town.lanes.position(np.array([lane]), np.array([L - 20.0]))
+    w.ego.position[:] = p[0]
+    w.ego.heading = float(h[0])
+    w.ego.speed = 5.0
+    red = lambda t: np.where(np.arange(len(town.lights)) == lt_i, RED, GREEN).astype(np.int8)  # noqa
+    w.lights.state = red
+    labels, events = [], []
+    for _ in range(60):
+        events += w.step(Control(0.0, 0.3, 0.0))
+        labels.append(w.affected_by_red())
+    runs = [e for e in events if e["type"] == "red_light" and e["light"] == lt_i]
+    assert len(runs) == 1
+    assert any(labels) and not labels[-1]  # inside the stop zone before the line, not after
+
+
+def test_leaving_route_detected():
+    w = World("Town06", tiny(vehicles=0, pedestrians=0), seed=2)
+    events = _drive_until(w, lambda _: Control(-0.5, 0.5, 0.0), 80)   # veer left off the lane
+    assert any(e["type"] == "outside_route_lanes" for e in events)
+    assert w.monitor.outside_m > 0
+
+
+def test_route_follower_completes_distance():
+    w = World("Town01", tiny(), seed=5)
+    f = RouteFollower()
+    events = _drive_until(w, f, 600)
+    assert w.route_completed_m > 150
+    assert not [e for e in events if e["type"] in ("route_deviation",)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", TOWNS)
+def test_no_npc_collisions_in_five_minutes(name):
+    w = World(name, get_config("tiny", ["sim.gnss_sigma_m=0"]), seed=0)
+    f = RouteFollower()
+    for _ in range(3000):
+        w.step(f(w))
+    assert w.traffic.collisions == 0, f"{name}: {w.traffic.collisions} NPC-NPC collisions"
+    assert (w.traffic.speed > 0.5).mean() > 0.3   # traffic flows, not gridlocked
