@@ -59,7 +59,8 @@ def cmd_sim_video(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() != ".mp4":
         raise BevkitError(f"--out must end in .mp4, got '{out}'")
-    stats = write_sim_video(args.town, cfg, args.seed, args.seconds, out, cameras=args.cameras)
+    stats = write_sim_video(args.town, cfg, args.seed, args.seconds, out, cameras=args.cameras,
+                            weather=args.weather)
     print(json.dumps(stats))
     return 0
 
@@ -101,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
     p.add_argument("--cameras", action="store_true", help="add the three cameras to the video")
+    p.add_argument("--weather", default="random", help="a weather preset name or 'random'")
     _add_config_args(p)
     p.set_defaults(func=cmd_sim_video)
 

@@ -23,6 +23,7 @@ the same bytes.
 from __future__ import annotations
 
 import math
+import time
 
 import cv2
 import numpy as np
@@ -36,11 +37,13 @@ from bevkit.sim.town import Town
 
 SHIFT = 4                     # sub-pixel bits for cv2 fills
 NEAR = 0.15                   # near plane [m]
-GUARD = 3.0                   # guard band |x|, |y| <= GUARD * z after clipping
 LOD_M = 40.0                 # vehicles beyond this lose chassis and unlit lamps
+_SLOW_FIELDS = ("cloudiness", "precipitation", "precipitation_deposits", "wetness",
+                "fog_density", "fog_distance", "wind_intensity")
 MIN_AREA = 0.3               # faces smaller than this [px^2] are skipped
 GAIN_SCALE = 2.0              # ground gain maps store gain / GAIN_SCALE * 255
 
+HOUSING = {"near": (2.9, 4.35, 0.55, 0.42, 0.4), "far": (3.9, 6.0, 0.85, 0.5, 0.6)}
 RANGE = {"vehicle": 90.0, "pedestrian": 60.0, "building": 140.0, "prop": 70.0, "light": 110.0}
 
 GLASS = np.array([72.0, 58.0, 48.0])
@@ -110,63 +113,69 @@ def _sub_boxes(xy, yaw, length, width, x0, x1, hw):
 
 def _ray_entry(c, ang, quads):
     """Distance along rays from point c at world angles ang (P,) to their first hit of quads
-    (P,4,2); inf where they miss."""
-    d = np.stack([np.cos(ang), np.sin(ang)], -1)[:, None, :]
-    p = quads
-    e = np.roll(quads, -1, axis=1) - p
-    w = p - c
-    den = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (w[..., 0] * e[..., 1] - w[..., 1] * e[..., 0]) / den
-        s = (w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]) / den
-    ok = (np.abs(den) > 1e-12) & (s >= -1e-9) & (s <= 1 + 1e-9) & (t > 0)
-    return np.where(ok, t, np.inf).min(-1)
+    (4,P,2) (vertex-major); inf where they miss."""
+    dx, dy = np.cos(ang), np.sin(ang)
+    best = np.full(len(ang), np.inf)
+    for k in range(4):
+        p, q = quads[k], quads[(k + 1) % 4]
+        ex, ey = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+        wx, wy = p[:, 0] - c[0], p[:, 1] - c[1]
+        den = dx * ey - dy * ex
+        ok = np.abs(den) > 1e-12
+        den = np.where(ok, den, 1.0)
+        t = (wx * ey - wy * ex) / den
+        sp = (wx * dy - wy * dx) / den
+        ok &= (sp >= -1e-9) & (sp <= 1 + 1e-9) & (t > 0)
+        best = np.where(ok & (t < best), t, best)
+    return best
 
 
-def _clip_poly(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-frame polygon (K,3) against the near plane and
-    the guard band; returns (M,3), M may be 0."""
-    planes = ((0.0, 0.0, 1.0, -NEAR), (-1.0, 0.0, GUARD, 0.0), (1.0, 0.0, GUARD, 0.0),
-              (0.0, -1.0, GUARD, 0.0), (0.0, 1.0, GUARD, 0.0))
-    pts = [tuple(p) for p in poly]
-    for a, b, cc, dd in planes:
-        if not pts:
-            break
-        out = []
-        n = len(pts)
-        for i in range(n):
-            p, q = pts[i], pts[(i + 1) % n]
-            fp = a * p[0] + b * p[1] + cc * p[2] + dd
-            fq = a * q[0] + b * q[1] + cc * q[2] + dd
-            if fp >= 0:
-                out.append(p)
-            if (fp >= 0) != (fq >= 0):
-                t = fp / (fp - fq)
-                out.append(tuple(p[k] + t * (q[k] - p[k]) for k in range(3)))
-        pts = out
-    return np.asarray(pts, np.float64).reshape(-1, 3)
+def _clip_near(pts: list) -> list:
+    """Clip a camera-frame polygon (list of (x, y, z)) to z >= NEAR (Sutherland-Hodgman).
+    Large but finite pixel coordinates after the clip are fine for cv2's fills."""
+    out = []
+    n = len(pts)
+    for i in range(n):
+        p, q = pts[i], pts[(i + 1) % n]
+        fp, fq = p[2] - NEAR, q[2] - NEAR
+        if fp >= 0:
+            out.append(p)
+        if (fp >= 0) != (fq >= 0):
+            t = fp / (fp - fq)
+            out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1]), NEAR))
+    return out
 
 
 class CameraRenderer:
     """Renders the rig's cameras for one town.
 
     `render(snap, weather)` -> {camera name: HxWx3 uint8 BGR}. `stage_ms` holds the last
-    frame's cost by stage (sky, ground, boxes, weather) when `profile=True`.
+    frame's cost by stage (sky, ground, boxes and their parts, rain) when `profile=True`.
+
+    Weather: light maps, sky and rain layers are cached per quantised weather
+    (`Weather.key`). With `weather_tolerance` (default) a drifting weather reuses the maps of
+    the last rebuild until some parameter moved by more than 1.5 deg (sun altitude), 3 deg
+    (azimuth) or 3 units (the 0-100 parameters); pixels then depend on the weather sequence
+    rendered before, deterministically. `weather_tolerance=False` keys on the weather alone.
     """
 
     def __init__(self, town: Town, rig: CameraRig | None = None, weather: Weather | None = None,
-                 *, px_per_m: float = 8.0, seed: int = 0, profile: bool = False):
+                 *, px_per_m: float = 8.0, seed: int = 0, profile: bool = False,
+                 weather_tolerance: bool = True):
         self.town = town
         self.rig = rig or default_rig()
         self.weather = weather or PRESETS["noon"]
         self.seed = int(seed)
         self.profile = profile
+        self.weather_tolerance = bool(weather_tolerance)
         self.stage_ms: dict = {}
         for cam in self.rig:
             if abs(cam.roll_deg) > 1e-9:
                 raise ValueError("the renderer supports cameras without roll")
         self.ground: GroundTexture = ground_texture(town, px_per_m, seed=0)
         self._cache: dict = {}
+        self._triu = None
+        self._cur = None
         self._setup_cameras()
         self._setup_static()
 
@@ -187,7 +196,8 @@ class CameraRenderer:
             below = ray_ego_z < -1e-4
             vg0 = int(np.argmax(below)) if below.any() else H
             # per-pixel ground point of every ground row (ego frame) and its distance
-            uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(vg0, H, dtype=np.float64))
+            uu, vv = np.meshgrid(np.arange(W, dtype=np.float64),
+                                 np.arange(vg0, H, dtype=np.float64))
             rays = np.stack([(uu - cx) / f, (vv - cy) / f, np.ones_like(uu)], -1) @ R
             t = np.where(rays[..., 2] < -1e-6, -cam.z / np.minimum(rays[..., 2], -1e-6), 1e4)
             t = np.minimum(t, 1e4)
@@ -211,10 +221,19 @@ class CameraRenderer:
                 if r == len(levels) or levels[r] != levels[r0]:
                     bands.append((vg0 + r0, vg0 + r, levels[r0]))
                     r0 = r
+            gx, gy = gp[..., 0] - 2.2, gp[..., 1]          # from the ego front (headlights)
+            rr = np.hypot(gx, gy)
+            phi = np.abs(np.arctan2(gy, np.maximum(gx, 1e-3)))
+            pool = (np.clip(1 - phi / 0.5, 0, 1) ** 1.5 * _smooth((rr - 0.5) / 4.0)
+                    / (1 + (rr / 16.0) ** 2) * (gx > 0))
+            fres = 0.25 + 0.75 * (1 - np.exp(-dist / 30.0))
             self._cams.append({
+                "pool": pool.astype(np.float32), "fres": fres.astype(np.float32),
+                "geo_key": (W, H, round(f, 6), cx, cy, vg0, cam.z, cam.pitch_deg),
                 "cam": cam, "K": K, "f": f, "cx": cx, "cy": cy, "W": W, "H": H, "vg0": vg0,
                 "dist": dist.astype(np.float32), "gp": gp[..., :2].astype(np.float32),
                 "bands": bands, "tan_u": (W / 2 + 2) / f, "tan_v": (H / 2 + 2) / f,
+                "T": cam.T_cam_from_ego,
             })
             yaws.append(math.radians(cam.yaw_deg))
             half = math.radians(cam.fov_deg) / 2
@@ -229,6 +248,7 @@ class CameraRenderer:
         self._sprite = self._glow_sprite(41)
 
     def _setup_static(self):
+        """One table of every static box (buildings, props, lamp heads, signal housings)."""
         town = self.town
         b = town.buildings
         nb = len(b)
@@ -236,48 +256,68 @@ class CameraRenderer:
         bfoot = box_corners(b[:, :2], b[:, 4], b[:, 2], b[:, 3]) if nb else np.zeros((0, 4, 2))
         bcol = BUILDING_PALETTE[(hb * len(BUILDING_PALETTE)).astype(int) % len(BUILDING_PALETTE)]
         bcol = bcol * (0.9 + 0.2 * _hash01(np.arange(nb), 2))[:, None]
-        p = town.props
+        p = town.props.reshape(-1, 6)
         light_poles = np.array([lt.pole_xy for lt in town.lights]).reshape(-1, 2)
         is_signal = np.zeros(len(p), bool)
         if len(p) and len(light_poles):
             dd = np.linalg.norm(p[:, None, :2] - light_poles[None], axis=-1).min(1)
             is_signal = dd < 0.05
-        is_post = (p[:, 5] >= 4.5) & (p[:, 2] < 0.5) & ~is_signal if len(p) else is_signal
+        is_post = (p[:, 5] >= 4.5) & (p[:, 2] < 0.5) & ~is_signal
         pfoot = box_corners(p[:, :2], p[:, 4], p[:, 2], p[:, 3]) if len(p) else np.zeros((0, 4, 2))
-        pcol = np.where(is_post[:, None] | is_signal[:, None], np.array([[70.0, 72, 75]]),
+        pcol = np.where((is_post | is_signal)[:, None], np.array([[70.0, 72, 75]]),
                         np.array([[60.0, 85, 70]]))
-        # lamp heads on street-light posts
         posts = p[is_post]
-        lamp_foot = box_corners(posts[:, :2], posts[:, 4], np.full(len(posts), 0.7),
-                                np.full(len(posts), 0.35)) if len(posts) else np.zeros((0, 4, 2))
-        # traffic-light housings
+        np_ = len(posts)
+        lfoot = box_corners(posts[:, :2], posts[:, 4], np.full(np_, 0.7), np.full(np_, 0.35)) \
+            if np_ else np.zeros((0, 4, 2))
         style = town.light_style
-        hz0, hz1 = (2.9, 4.3) if style == "near" else (4.0, 5.4)
+        # (z0, z1, width, depth, lamp size): far-side (US) heads are bigger, seen from further
+        hz0, hz1, hwid, hdep, lamp = HOUSING["near" if style == "near" else "far"]
         nl = len(town.lights)
         if nl:
             hy = np.array([lt.housing_yaw for lt in town.lights])
             pole = np.array([lt.pole_xy for lt in town.lights])
-            hc = pole + 0.38 * np.stack([np.cos(hy), np.sin(hy)], -1)
-            hfoot = box_corners(hc, hy, np.full(nl, 0.42), np.full(nl, 0.55))
+            hc = pole + (0.2 + hdep / 2) * np.stack([np.cos(hy), np.sin(hy)], -1)
+            hfoot = box_corners(hc, hy, np.full(nl, hdep), np.full(nl, hwid))
         else:
-            hy = np.zeros(0)
             hfoot = np.zeros((0, 4, 2))
-        self._static = {
-            "building": dict(foot=bfoot, z0=np.zeros(nb), z1=b[:, 5], col=bcol,
-                             top=bcol * 0.55),
-            "prop": dict(foot=pfoot, z0=np.zeros(len(p)), z1=p[:, 5], col=pcol, top=pcol),
-            "lamp": dict(foot=lamp_foot, z0=posts[:, 5] - 0.22, z1=posts[:, 5],
-                         col=np.tile([[80.0, 82, 85]], (len(posts), 1)),
-                         top=np.tile([[80.0, 82, 85]], (len(posts), 1))),
-            "housing": dict(foot=hfoot, z0=np.full(nl, hz0), z1=np.full(nl, hz1),
-                            col=np.tile([[40.0, 40, 38]], (nl, 1)),
-                            top=np.tile([[40.0, 40, 38]], (nl, 1))),
+        grey = np.array([80.0, 82, 85])
+        hcol = np.array([40.0, 40, 38])
+        foot = np.concatenate([bfoot, pfoot, lfoot, hfoot])
+        n = len(foot)
+        kind = np.concatenate([np.zeros(nb, int), np.ones(len(p), int), np.full(np_, 2, int),
+                               np.full(nl, 3, int)])
+        self._st = {
+            "foot": foot,
+            "z0": np.concatenate([np.zeros(nb + len(p)), posts[:, 5] - 0.22, np.full(nl, hz0)]),
+            "z1": np.concatenate([b[:, 5], p[:, 5], posts[:, 5], np.full(nl, hz1)]),
+            "col": np.concatenate([bcol, pcol, np.tile(grey, (np_, 1)), np.tile(hcol, (nl, 1))]),
+            "top": np.concatenate([bcol * 0.55, pcol, np.tile(grey, (np_, 1)),
+                                   np.tile(hcol, (nl, 1))]),
+            "kind": kind,
+            "range": np.array([RANGE["building"], RANGE["prop"], RANGE["prop"],
+                               RANGE["light"]])[kind] if n else np.zeros(0),
+            "light": np.concatenate([np.full(nb + len(p) + np_, -1), np.arange(nl)]),
         }
-        for k, d in self._static.items():
-            d["centre"] = d["foot"].mean(1) if len(d["foot"]) else np.zeros((0, 2))
-            d["radius"] = (np.linalg.norm(d["foot"] - d["centre"][:, None], axis=-1).max(1)
-                           if len(d["foot"]) else np.zeros(0))
+        st = self._st
+        st["centre"] = foot.mean(1) if n else np.zeros((0, 2))
+        st["radius"] = np.linalg.norm(foot - st["centre"][:, None], axis=-1).max(1) if n \
+            else np.zeros(0)
         self._housing_z = (hz0, hz1)
+        zc = (hz0 + hz1) / 2
+        # three lamps per housing (red on top), on the face the housing's yaw points to
+        gap = (hz1 - hz0 - 3 * lamp) / 4
+        self._lamp_z = np.array([[hz1 - gap - lamp, hz1 - gap], [zc - lamp / 2, zc + lamp / 2],
+                                 [hz0 + gap, hz0 + gap + lamp]])
+        self._lamp_s = (0.5 - lamp / hwid / 2, 0.5 + lamp / hwid / 2)
+        self._lamp_state = np.array([2, 1, 0])
+        self._lamp_on = np.array([LAMP_ON[i] for i in (2, 1, 0)], float)
+        self._lamp_off = np.array([LAMP_OFF[i] for i in (2, 1, 0)], float)
+        # vehicle templates as local corner offsets (units of length / width / height)
+        hw = _VP[:, :, 2]
+        x0, x1 = _VP[:, :, 0], _VP[:, :, 1]
+        self._vlx = np.stack([x1, x1, x0, x0], -1)                      # (4 kinds, 3, 4)
+        self._vly = np.stack([hw, -hw, -hw, hw], -1)
 
     @staticmethod
     def _glow_sprite(n):
@@ -286,69 +326,94 @@ class CameraRenderer:
 
     # ----------------------------------------------------------------------- per weather
     def _weather_maps(self, w: Weather):
-        key = w.key(0.5)
+        """Per-weather light maps (cached on the quantised weather, see Weather.key)."""
+        cur = self._cur if self.weather_tolerance else None
+        if cur is not None and cur[0] is not w:
+            same = w == cur[0] or (abs(w.sun_altitude_angle - cur[0].sun_altitude_angle) < 1.5
+                                   and abs((w.sun_azimuth_angle - cur[0].sun_azimuth_angle + 180)
+                                           % 360 - 180) < 3.0
+                                   and all(abs(getattr(w, k) - getattr(cur[0], k)) < 3.0
+                                           for k in _SLOW_FIELDS))
+            if same:
+                return cur[1]
+        elif cur is not None:
+            return cur[1]
+        key = w.key()
         if key in self._cache:
+            self._cur = (w, self._cache[key])
             return self._cache[key]
-        if len(self._cache) > 16:
-            self._cache.clear()
+        if len(self._cache) > 24:
+            for k in [k for k in self._cache if k and k[0] == "maps"][:12]:
+                self._cache.pop(k)
         L = w.lighting()
         out = {"L": L, "cams": []}
+        f32 = np.float32
         sun_g = L.sun_bgr * max(0.0, L.sun_dir[2])
-        base = (L.ambient_bgr + sun_g) * (1.0 - 0.35 * L.wet)
-        rng = np.random.default_rng([self.seed, 7])
+        base = ((L.ambient_bgr + sun_g) * (1.0 - 0.35 * L.wet)).astype(f32)
+        wet_k = L.wet * (0.75 + 0.25 * L.puddles)
+        refl = ((0.55 * L.sky_horizon + 0.45 * L.sky_zenith) * (0.3 + 0.7 * (1 - L.night))
+                * wet_k * 0.42).astype(f32)
+        hl = (L.night * 1.1 * np.array([0.95, 1.0, 1.0])).astype(f32)
+        fog = L.fog_bgr.astype(f32)
+        shared = {}
         for c in self._cams:
-            d = c["dist"].astype(np.float64)
-            T = np.exp(-L.fog_beta * np.maximum(0.0, d - L.fog_start))[..., None]
-            gp = c["gp"].astype(np.float64)
-            # ego headlight pool, ego front at +2.2 m
-            hx, hy = gp[..., 0] - 2.2, gp[..., 1]
-            r = np.hypot(hx, hy)
-            phi = np.abs(np.arctan2(hy, np.maximum(hx, 1e-3)))
-            pool = (np.clip(1 - phi / 0.6, 0, 1) ** 1.5 * _smooth((r - 0.5) / 4.0)
-                    / (1 + (r / 16.0) ** 2) * (hx > 0))
-            light = base + L.night * 1.5 * pool[..., None] * np.array([0.95, 1.0, 1.0])
-            G = T * light
-            F = (1 - T) * L.fog_bgr
-            fres = 0.25 + 0.75 * (1 - np.exp(-d / 30.0))
-            wet_k = L.wet * (0.75 + 0.25 * L.puddles)
-            refl = (0.55 * L.sky_horizon + 0.45 * L.sky_zenith) * (0.3 + 0.7 * (1 - L.night)) \
-                + L.night * 60.0 * pool[..., None]
-            R = T * wet_k * 0.42 * fres[..., None] * refl
-            cm = {
-                "G": np.clip(G / GAIN_SCALE * 255 + 0.5, 0, 255).astype(np.uint8),
-                "F": np.clip(F + 0.5, 0, 255).astype(np.uint8),
-                "R": np.clip(R + 0.5, 0, 255).astype(np.uint8) if wet_k > 0.03 else None,
-                "T": np.clip(np.repeat(T, 3, -1) * 255 + 0.5, 0, 255).astype(np.uint8)
-                if L.night > 0.05 else None,
-            }
-            cm["sky"] = self._sky_panorama(c, L, rng)
-            out["cams"].append(cm)
-        # rain streak layers
+            gk = c["geo_key"]
+            if gk not in shared:
+                d = c["dist"]
+                T = np.exp(f32(-L.fog_beta) * np.maximum(d - f32(L.fog_start), f32(0)))
+                T3 = T[..., None]
+                shared[gk] = {
+                    "T3": T3, "F": np.clip((1 - T3) * fog + 0.5, 0, 255).astype(np.uint8),
+                    "Tu8": np.clip(np.repeat(T3, 3, -1) * 255 + 0.5, 0, 255).astype(np.uint8)
+                    if L.night > 0.05 else None,
+                    "sky": self._sky_panorama(c, L)}
+            sh = shared[gk]
+            T3 = sh["T3"]
+            pool = c["pool"][..., None]
+            G = T3 * (base + hl * pool) if L.night > 0.01 else T3 * base
+            R = None
+            if wet_k > 0.03:
+                R = T3 * c["fres"][..., None] * (refl + f32(L.night * 60.0 * wet_k * 0.42) * pool)
+                R = np.clip(R + 0.5, 0, 255).astype(np.uint8)
+            out["cams"].append({
+                "G": np.clip(G * f32(255 / GAIN_SCALE) + 0.5, 0, 255).astype(np.uint8),
+                "F": sh["F"], "R": R, "T": sh["Tu8"], "sky": sh["sky"]})
         if L.rain > 0.02:
-            out["rain"] = [[self._streaks(c, L, rng) for _ in range(4)] for c in self._cams]
+            out["rain"] = [self._streak_layers(c, L) for c in self._cams]
         self._cache[key] = out
+        self._cur = (w, out)
         return out
 
-    def _sky_panorama(self, c, L: Lighting, rng):
+    def _streak_layers(self, c, L: Lighting, n: int = 4):
+        key = ("rain", c["W"], c["H"], round(L.rain * 10), round(L.wind * 4), round(L.night * 4))
+        if key not in self._cache:
+            rng = np.random.default_rng([self.seed, 13, *key[1:]])
+            self._cache[key] = [self._streaks(c, L, rng) for _ in range(n)]
+        return self._cache[key]
+
+    def _sky_panorama(self, c, L: Lighting):
         """Sky rows for all world yaws: (vg0, P + W, 3) with P = columns per turn."""
         f, W, vg0, cy = c["f"], c["W"], c["vg0"], c["cy"]
         if vg0 == 0:
             return None
+        rng = np.random.default_rng([self.seed, 7])
         P = int(round(2 * math.pi * f))
         v = np.arange(vg0, dtype=np.float64)
         elev = np.arctan2(cy - v, f) + math.radians(c["cam"].pitch_deg) * -1
         t = _smooth(np.clip(elev / math.radians(35), 0, 1)) ** 0.7
         grad = L.sky_horizon[None] * (1 - t[:, None]) + L.sky_zenith[None] * t[:, None]
-        sky = np.repeat(grad[:, None, :], P + W, axis=1)
+        sky = np.repeat(grad[:, None, :].astype(np.float32), P + W, axis=1)
         cloud = self.weather_cloud(vg0, P, f, rng)
         cl = np.concatenate([cloud, cloud[:, :W]], 1)
         amount = min(1.0, L.cloud * 1.15)
         if amount > 0.01:
-            a = np.clip((cl - (1 - amount)) / max(amount, 0.3), 0, 1)[..., None] * min(1, amount * 2)
+            a = np.clip((cl - np.float32(1 - amount)) * np.float32(1 / max(amount, 0.3)), 0, 1)
+            a = a[..., None] * np.float32(min(1, amount * 2))
             ccol = (L.sky_horizon * 0.35 + np.array([215.0, 215, 215]) * 0.65) \
                 * (0.25 + 0.75 * (1 - L.night)) * (1 - 0.45 * L.rain)
-            ccol = ccol * (1 - L.fog_beta * 3)
-            sky = sky * (1 - a * 0.85) + ccol * a * 0.85
+            ccol = (ccol * (1 - L.fog_beta * 3)).astype(np.float32)
+            a = a * np.float32(0.85)
+            sky += a * (ccol - sky)
         if L.night > 0.5:  # a few stars
             n = int(P * vg0 / 400 * (1 - L.cloud))
             ys = rng.integers(0, max(1, vg0 - 5), n)
@@ -358,7 +423,7 @@ class CameraRenderer:
             sky[ys, xs + P * (xs < W)] = sky[ys, xs]
         return np.clip(sky + 0.5, 0, 255).astype(np.uint8)
 
-    def weather_cloud(self, rows, P, f, rng):
+    def weather_cloud(self, rows, P, f, rng=None):
         key = ("cloud", rows, P)
         if key not in self._cache:
             r2 = np.random.default_rng([self.seed, 11])
@@ -376,12 +441,12 @@ class CameraRenderer:
     def _streaks(self, c, L: Lighting, rng):
         H, W = c["H"], c["W"]
         img = np.zeros((H, W), np.uint8)
-        n = int(420 * L.rain)
+        n = int(260 * L.rain)
         x = rng.uniform(-20, W + 20, n)
         y = rng.uniform(-20, H, n)
         ln = rng.uniform(6, 16, n)
         slant = 0.15 + 0.5 * L.wind
-        val = (rng.uniform(35, 80, n) * (0.35 + 0.65 * (1 - L.night))).astype(int)
+        val = (rng.uniform(25, 60, n) * (0.35 + 0.65 * (1 - L.night))).astype(int)
         for i in range(n):
             p0 = (int(x[i] * 16), int(y[i] * 16))
             p1 = (int((x[i] - slant * ln[i]) * 16), int((y[i] + ln[i]) * 16))
@@ -390,288 +455,288 @@ class CameraRenderer:
 
     # ------------------------------------------------------------------------- objects
     def _cull(self, centre, yaw, foot_centre, radius, rng_max):
-        d = foot_centre - centre
-        dist = np.hypot(d[:, 0], d[:, 1])
-        az = np.arctan2(d[:, 1], d[:, 0]) - yaw
+        dx, dy = foot_centre[:, 0] - centre[0], foot_centre[:, 1] - centre[1]
+        dist = np.hypot(dx, dy)
+        az = np.arctan2(dy, dx) - yaw
         az = (az + np.pi) % (2 * np.pi) - np.pi
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ang = np.arcsin(np.clip(radius / np.maximum(dist, 1e-6), 0, 1))
+        ang = np.arcsin(np.minimum(radius / np.maximum(dist, 1e-6), 1.0))
         ok = (dist - radius < rng_max) & (az + ang >= self._az_lo) & (az - ang <= self._az_hi)
         return np.nonzero(ok | (dist <= radius))[0]
 
     def _collect(self, snap: Snapshot, centre, yaw, night: float):
-        """Boxes and decals of everything near the rig, as flat arrays."""
-        boxes = {k: [] for k in ("foot", "z0", "z1", "col", "top", "obj", "level", "emit_bot",
-                                 "no_top", "hide")}
-        decals = {k: [] for k in ("box", "face", "s0", "s1", "z0", "z1", "col", "emit",
-                                  "show_")}
-        obj_foot = []
+        """Boxes and decals of everything near the rig, as flat arrays, plus one footprint per
+        object for the depth order."""
+        parts, dparts, feet = [], [], []
         n_obj = 0
         n_box = 0
-
-        def add_boxes(foot, z0, z1, col, top, obj, level, emit_bot=None, no_top=None,
-                      hide=None):
-            nonlocal n_box
-            boxes["foot"].append(foot)
-            boxes["z0"].append(z0)
-            boxes["z1"].append(z1)
-            boxes["col"].append(col)
-            boxes["top"].append(top)
-            boxes["obj"].append(obj)
-            boxes["level"].append(level)
-            boxes["emit_bot"].append(np.zeros(len(z0), bool) if emit_bot is None else emit_bot)
-            boxes["no_top"].append(np.zeros(len(z0), bool) if no_top is None else no_top)
-            boxes["hide"].append(np.zeros(len(z0), bool) if hide is None else hide)
-            first = n_box
-            n_box += len(z0)
-            return first
-
-        def add_decals(box, face, s0, s1, z0, z1, col, emit, show=None):
-            decals["show_"].append(np.ones(len(box), bool) if show is None else show)
-            decals["box"].append(box)
-            decals["face"].append(face)
-            decals["s0"].append(s0)
-            decals["s1"].append(s1)
-            decals["z0"].append(z0)
-            decals["z1"].append(z1)
-            decals["col"].append(col)
-            decals["emit"].append(emit)
-
-        # vehicles
+        lit = night > 0.3
+        # vehicles ---------------------------------------------------------------------
         V = len(snap.veh_xy)
         if V:
             vxy = np.asarray(snap.veh_xy, float)
-            rad = 0.5 * np.hypot(snap.veh_size[:, 0], snap.veh_size[:, 1])
-            sel = self._cull(centre, yaw, vxy, rad, RANGE["vehicle"])
-            if len(sel):
+            vs = np.asarray(snap.veh_size, float)
+            sel = self._cull(centre, yaw, vxy, 0.5 * np.hypot(vs[:, 0], vs[:, 1]),
+                             RANGE["vehicle"])
+            n = len(sel)
+            if n:
                 k = np.clip(np.asarray(snap.veh_kind)[sel].astype(int), 0, 3)
-                L_, W_ = snap.veh_size[sel, 0].astype(float), snap.veh_size[sel, 1].astype(float)
+                ln, wd = vs[sel, 0], vs[sel, 1]
                 hgt = np.asarray(snap.veh_height, float)[sel]
                 xy, yw = vxy[sel], np.asarray(snap.veh_yaw, float)[sel]
+                c, s = np.cos(yw)[:, None, None], np.sin(yw)[:, None, None]
+                LX = self._vlx[k] * ln[:, None, None]
+                LY = self._vly[k] * wd[:, None, None]
+                foot = np.empty((n, _NP, 4, 2))
+                foot[..., 0] = xy[:, 0, None, None] + c * LX - s * LY
+                foot[..., 1] = xy[:, 1, None, None] + s * LX + c * LY
+                feet.append(box_corners(xy, yw, ln, wd))
+                tp = _VP[k]                                          # (n, 3, 7)
                 body = np.asarray(snap.veh_colour, float)[sel]
-                n = len(sel)
-                obj = n_obj + np.arange(n)
-                obj_foot.append(box_corners(xy, yw, L_, W_))
-                n_obj += n
-                parts = _VP[k]                                    # (n, 3, 7)
-                roles = np.stack([body, np.tile(DARK, (n, 1)), np.tile(GLASS, (n, 1)),
-                                  body * 0.35 + 150.0,
-                                  SKIN[(_hash01(np.arange(n) + V, 3) * 4).astype(int)]], 1)
-                rep = lambda a: np.repeat(a, _NP, axis=0)  # noqa: E731
-                pf = parts.reshape(-1, 7)
-                foot = _sub_boxes(rep(xy), rep(yw), rep(L_), rep(W_), pf[:, 0], pf[:, 1], pf[:, 2])
-                ri = np.arange(n * _NP) // _NP
-                col = roles[ri, pf[:, 5].astype(int)]
-                top = roles[ri, pf[:, 6].astype(int)]
-                level = np.tile(np.arange(_NP), n).astype(float)
-                # truck cargo and cab sit side by side: nearer one later
-                is_truck = np.repeat(k == 2, _NP) & (level > 0)
-                if is_truck.any():
-                    dc = np.linalg.norm(foot.mean(1) - centre, axis=1)
-                    level = np.where(is_truck, 1.0 + 0.5 * (dc.max() + 1 - dc) / (dc.max() + 1),
-                                     level)
-                far = np.linalg.norm(xy - centre, axis=1) > LOD_M
-                part = np.tile(np.arange(_NP), n)
-                first = add_boxes(foot, rep(hgt) * pf[:, 3], rep(hgt) * pf[:, 4], col, top,
-                                  rep(obj), level, no_top=part == 0,
-                                  hide=(part == 0) & rep(far) & (rep(k) != 3))
-                dec = _VD[k].reshape(-1, 7)                       # (n*4, 7)
-                di = np.arange(n * _ND) // _ND
-                role = dec[:, 6].astype(int)
-                brake = np.repeat(np.asarray(snap.veh_braking, bool)[sel], _ND)
-                lit = night > 0.3
-                head = HEAD_ON if lit else HEAD_DAY
-                tail = np.where(brake[:, None], TAIL_ON, TAIL_ON * 0.75 if lit else TAIL_DAY)
-                dcol = np.where(role[:, None] == 0, head, np.where(role[:, None] == 1, tail, GLASS))
+                R = np.empty((n, 5, 3))
+                R[:, 0] = body
+                R[:, 1] = DARK
+                R[:, 2] = GLASS
+                R[:, 3] = body * 0.35 + 150.0
+                R[:, 4] = SKIN[(_hash01(sel, 3) * 4).astype(int)]
+                rows = np.arange(n)[:, None]
+                far = np.hypot(xy[:, 0] - centre[0], xy[:, 1] - centre[1]) > LOD_M
+                level = np.broadcast_to(np.arange(_NP, dtype=float), (n, _NP)).copy()
+                truck = k == 2
+                if truck.any():  # cargo and cab side by side: the nearer one later
+                    fc = foot[truck].mean(2)
+                    dc = np.hypot(fc[..., 0] - centre[0], fc[..., 1] - centre[1])
+                    level[truck, 1:] = 1.0 + 0.5 / (1.0 + dc[:, 1:])
+                hide = np.zeros((n, _NP), bool)
+                hide[:, 0] = far & (k != 3)
+                notop = np.zeros((n, _NP), bool)
+                notop[:, 0] = True
+                parts.append(dict(
+                    foot=foot.reshape(-1, 4, 2), z0=(hgt[:, None] * tp[..., 3]).ravel(),
+                    z1=(hgt[:, None] * tp[..., 4]).ravel(),
+                    col=R[rows, tp[..., 5].astype(int)].reshape(-1, 3),
+                    top=R[rows, tp[..., 6].astype(int)].reshape(-1, 3),
+                    obj=np.repeat(n_obj + np.arange(n), _NP), level=level.ravel(),
+                    emit_bot=np.zeros(n * _NP, bool), no_top=notop.ravel(), hide=hide.ravel()))
+                dec = _VD[k]                                           # (n, 4, 7)
+                role = dec[..., 6].astype(int)
+                brake = np.asarray(snap.veh_braking, bool)[sel][:, None]
+                tail = np.where(brake[..., None], TAIL_ON, TAIL_ON * 0.75 if lit else TAIL_DAY)
+                dcol = np.where((role == 0)[..., None], HEAD_ON if lit else HEAD_DAY,
+                                np.where((role == 1)[..., None], tail, GLASS))
                 demit = np.where(role == 0, lit, np.where(role == 1, lit | brake, False))
-                hd = np.repeat(hgt, _ND)
-                add_decals(first + di * _NP + dec[:, 0].astype(int), dec[:, 1].astype(int),
-                           dec[:, 2], dec[:, 3], dec[:, 4] * hd, dec[:, 5] * hd, dcol, demit,
-                           show=demit | ~np.repeat(far, _ND))
-        # pedestrians
+                dparts.append(dict(
+                    box=(n_box + rows * _NP + dec[..., 0].astype(int)).ravel(),
+                    face=dec[..., 1].astype(int).ravel(), s0=dec[..., 2].ravel(),
+                    s1=dec[..., 3].ravel(), z0=(dec[..., 4] * hgt[:, None]).ravel(),
+                    z1=(dec[..., 5] * hgt[:, None]).ravel(), col=dcol.reshape(-1, 3),
+                    emit=demit.ravel(), show=(demit | ~far[:, None]).ravel()))
+                n_obj += n
+                n_box += n * _NP
+        # pedestrians ------------------------------------------------------------------
         P = len(snap.ped_xy)
         if P:
             pxy = np.asarray(snap.ped_xy, float)
             sel = self._cull(centre, yaw, pxy, np.full(P, 0.5), RANGE["pedestrian"])
-            if len(sel):
-                n = len(sel)
+            n = len(sel)
+            if n:
                 xy, yw = pxy[sel], np.asarray(snap.ped_yaw, float)[sel]
-                ln = np.maximum(np.asarray(snap.ped_size, float)[sel, 0], 0.2)
-                wd = np.maximum(np.asarray(snap.ped_size, float)[sel, 1], 0.3)
+                sz = np.asarray(snap.ped_size, float)[sel]
+                ln, wd = np.maximum(sz[:, 0], 0.2), np.maximum(sz[:, 1], 0.3)
                 hg = np.asarray(snap.ped_height, float)[sel]
                 pc = np.asarray(snap.ped_colour, float)[sel]
-                obj = n_obj + np.arange(n)
-                obj_foot.append(box_corners(xy, yw, ln, wd))
-                n_obj += n
+                hl = np.stack([0.35 * ln, 0.5 * ln, np.full(n, 0.105)], 1)[..., None]
+                hw = np.stack([0.4 * wd, 0.5 * wd, np.full(n, 0.095)], 1)[..., None]
+                LX = hl * np.array([1.0, 1, -1, -1])
+                LY = hw * np.array([1.0, -1, -1, 1])
+                c, s = np.cos(yw)[:, None, None], np.sin(yw)[:, None, None]
+                foot = np.empty((n, 3, 4, 2))
+                foot[..., 0] = xy[:, 0, None, None] + c * LX - s * LY
+                foot[..., 1] = xy[:, 1, None, None] + s * LX + c * LY
+                feet.append(foot[:, 1])
                 skin = SKIN[(_hash01(sel, 5) * 4).astype(int)]
-                legs = box_corners(xy, yw, ln * 0.7, wd * 0.8)
-                torso = box_corners(xy, yw, ln, wd)
-                head = box_corners(xy, yw, np.full(n, 0.21), np.full(n, 0.19))
-                foot = np.stack([legs, torso, head], 1).reshape(-1, 4, 2)
-                z0 = np.stack([np.zeros(n), hg * 0.47, hg * 0.865], 1).ravel()
-                z1 = np.stack([hg * 0.47, hg * 0.84, hg], 1).ravel()
                 col = np.stack([pc[:, 1], pc[:, 0], skin], 1).reshape(-1, 3)
-                hair = skin * 0.3
-                top = np.stack([pc[:, 1], pc[:, 0], hair], 1).reshape(-1, 3)
-                add_boxes(foot, z0, z1, col, top, np.repeat(obj, 3), np.tile([0.0, 1, 2], n),
-                          no_top=np.tile([True, True, False], n))
-        # static: buildings, props (+ lamp heads), traffic-light housings
-        for kind, rng_max in (("building", RANGE["building"]), ("prop", RANGE["prop"])):
-            st = self._static[kind]
-            if not len(st["z0"]):
-                continue
-            sel = self._cull(centre, yaw, st["centre"], st["radius"], rng_max)
-            if not len(sel):
-                continue
+                top = np.stack([pc[:, 1], pc[:, 0], skin * 0.3], 1).reshape(-1, 3)
+                z0 = (hg[:, None] * np.array([0.0, 0.47, 0.865])).ravel()
+                z1 = (hg[:, None] * np.array([0.47, 0.84, 1.0])).ravel()
+                parts.append(dict(
+                    foot=foot.reshape(-1, 4, 2), z0=z0, z1=z1, col=col, top=top,
+                    obj=np.repeat(n_obj + np.arange(n), 3), level=np.tile([0.0, 1, 2], n),
+                    emit_bot=np.zeros(3 * n, bool), no_top=np.tile([True, True, False], n),
+                    hide=np.zeros(3 * n, bool)))
+                n_obj += n
+                n_box += 3 * n
+        # static -----------------------------------------------------------------------
+        st = self._st
+        if len(st["z0"]):
+            sel = self._cull(centre, yaw, st["centre"], st["radius"], st["range"][0])
+            if len(sel):
+                sel = sel[np.hypot(st["centre"][sel, 0] - centre[0], st["centre"][sel, 1]
+                                   - centre[1]) - st["radius"][sel] < st["range"][sel]]
             n = len(sel)
-            obj = n_obj + np.arange(n)
-            obj_foot.append(st["foot"][sel])
-            n_obj += n
-            add_boxes(st["foot"][sel], st["z0"][sel], st["z1"][sel], st["col"][sel],
-                      st["top"][sel], obj, np.zeros(n))
-        st = self._static["lamp"]
-        if len(st["z0"]):
-            sel = self._cull(centre, yaw, st["centre"], st["radius"], RANGE["prop"])
-            if len(sel):
-                n = len(sel)
-                obj_foot.append(st["foot"][sel])
-                add_boxes(st["foot"][sel], st["z0"][sel], st["z1"][sel], st["col"][sel],
-                          st["top"][sel], n_obj + np.arange(n), np.zeros(n),
-                          np.full(n, night > 0.3))
+            if n:
+                kind = st["kind"][sel]
+                feet.append(st["foot"][sel])
+                parts.append(dict(
+                    foot=st["foot"][sel], z0=st["z0"][sel], z1=st["z1"][sel],
+                    col=st["col"][sel], top=st["top"][sel], obj=n_obj + np.arange(n),
+                    level=np.zeros(n), emit_bot=(kind == 2) & lit, no_top=np.zeros(n, bool),
+                    hide=np.zeros(n, bool)))
+                hs = np.nonzero(kind == 3)[0]
+                if len(hs):
+                    li = st["light"][sel[hs]]
+                    ls = np.asarray(snap.light_state, int).ravel()
+                    state = np.where(li < len(ls), ls[np.minimum(li, max(len(ls) - 1, 0))]
+                                     if len(ls) else 0, 0)
+                    on = state[:, None] == self._lamp_state[None]                # (h, 3)
+                    m = 3 * len(hs)
+                    dparts.append(dict(
+                        box=np.repeat(n_box + hs, 3), face=np.zeros(m, int),
+                        s0=np.full(m, self._lamp_s[0]), s1=np.full(m, self._lamp_s[1]),
+                        z0=np.tile(self._lamp_z[:, 0], len(hs)),
+                        z1=np.tile(self._lamp_z[:, 1], len(hs)),
+                        col=np.where(on[..., None], self._lamp_on, self._lamp_off).reshape(-1, 3),
+                        emit=on.ravel(), show=np.ones(m, bool)))
                 n_obj += n
-        st = self._static["housing"]
-        if len(st["z0"]):
-            sel = self._cull(centre, yaw, st["centre"], st["radius"], RANGE["light"])
-            if len(sel):
-                n = len(sel)
-                obj_foot.append(st["foot"][sel])
-                first = add_boxes(st["foot"][sel], st["z0"][sel], st["z1"][sel], st["col"][sel],
-                                  st["top"][sel], n_obj + np.arange(n), np.zeros(n))
-                n_obj += n
-                state = np.asarray(snap.light_state, int)[sel] if len(snap.light_state) \
-                    else np.zeros(n, int)
-                hz0, hz1 = self._housing_z
-                zc = (hz0 + hz1) / 2
-                lamps = ((2, hz1 - 0.44, hz1 - 0.08), (1, zc - 0.18, zc + 0.18),
-                         (0, hz0 + 0.08, hz0 + 0.44))
-                bidx, cols, emits, zz0, zz1 = [], [], [], [], []
-                for li, a, b in lamps:
-                    on = state == li
-                    bidx.append(first + np.arange(n))
-                    cols.append(np.where(on[:, None], np.array(LAMP_ON[li], float),
-                                         np.array(LAMP_OFF[li], float)))
-                    emits.append(on)
-                    zz0.append(np.full(n, a))
-                    zz1.append(np.full(n, b))
-                m = 3 * n
-                add_decals(np.concatenate(bidx), np.zeros(m, int), np.full(m, 0.17),
-                           np.full(m, 0.83), np.concatenate(zz0), np.concatenate(zz1),
-                           np.concatenate(cols), np.concatenate(emits))
+                n_box += n
         if not n_box:
             return None
-        B = {k: np.concatenate(v) for k, v in boxes.items()}
-        D = {k: np.concatenate(v) for k, v in decals.items()} if decals["box"] else None
-        if D is not None:
-            D["show"] = D.pop("show_")
-        return B, D, np.concatenate(obj_foot)
+        B = {k: np.concatenate([p_[k] for p_ in parts]) for k in parts[0]}
+        D = {k: np.concatenate([p_[k] for p_ in dparts]) for k in dparts[0]} if dparts else None
+        return B, D, np.concatenate(feet)
 
     def _order(self, centre, yaw, foot):
         """Rank of every object (0 drawn first) from pairwise ray tests on the footprints."""
         n = len(foot)
-        d = foot - centre
-        dist = np.hypot(d[..., 0], d[..., 1])
-        key = dist.min(1)
         if n < 2:
             return np.zeros(n, int)
-        a = np.arctan2(d[..., 1], d[..., 0]) - yaw
+        ft = foot.transpose(1, 0, 2)                              # (4, n, 2)
+        dx, dy = ft[..., 0] - centre[0], ft[..., 1] - centre[1]
+        key = np.hypot(dx, dy).min(0)
+        a = np.arctan2(dy, dx) - yaw
         a = (a + np.pi) % (2 * np.pi) - np.pi
-        lo, hi = a.min(1), a.max(1)
-        I, J = np.triu_indices(n, 1)
+        lo, hi = a.min(0), a.max(0)
+        if self._triu is None or self._triu[0] != n:
+            self._triu = (n, np.triu_indices(n, 1))
+        I, J = self._triu[1]
         ov = (lo[I] < hi[J]) & (lo[J] < hi[I])
         I, J = I[ov], J[ov]
         if len(I):
             mid = 0.5 * (np.maximum(lo[I], lo[J]) + np.minimum(hi[I], hi[J])) + yaw
-            ti = _ray_entry(centre, mid, foot[I])
-            tj = _ray_entry(centre, mid, foot[J])
+            t = _ray_entry(centre, np.concatenate([mid, mid]), ft[:, np.concatenate([I, J])])
+            ti, tj = t[:len(I)], t[len(I):]
             ok = np.isfinite(ti) & np.isfinite(tj)
-            near = np.where(ti < tj, I, J)[ok]
-            far = np.where(ti < tj, J, I)[ok]
+            closer = ti < tj
+            near = np.where(closer, I, J)[ok]
+            far = np.where(closer, J, I)[ok]
             for _ in range(32):
-                new = key.copy()
-                np.maximum.at(new, far, key[near] + 1e-3)
-                if np.array_equal(new, key):
+                bad = key[far] < key[near] + 1e-3
+                if not bad.any():
                     break
-                key = new
+                np.maximum.at(key, far[bad], key[near[bad]] + 1e-3)
         order = np.argsort(-key, kind="stable")
         rank = np.empty(n, int)
         rank[order] = np.arange(n)
         return rank
 
     def _faces(self, B, D, rank, cam_xyz, L: Lighting, snap: Snapshot):
-        """Visible faces from cam_xyz: vertices (F,4,3) world, colours (F,3), sort keys."""
+        """Visible faces from cam_xyz in draw order: vertices (F,4,3) world, colours (F,3)."""
         foot, z0, z1 = B["foot"], B["z0"], B["z1"]
-        nb = len(z0)
-        q = np.roll(foot, -1, axis=1)
-        e = q - foot                                              # (nb,4,2)
-        nrm = np.stack([-e[..., 1], e[..., 0]], -1)
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-9)
-        vis = (((cam_xyz[:2] - foot) * nrm).sum(-1) > 1e-6) & ~B["hide"][:, None]
+        q = foot[:, [1, 2, 3, 0]]
+        e = q - foot                                              # (nb,4,2) edges
+        ex, ey = e[..., 0], e[..., 1]
+        inv = 1.0 / np.maximum(np.hypot(ex, ey), 1e-9)
+        nx, ny = -ey * inv, ex * inv                              # outward normals
+        vis = ((cam_xyz[0] - foot[..., 0]) * nx + (cam_xyz[1] - foot[..., 1]) * ny > 1e-6) \
+            & ~B["hide"][:, None]
         bi, fi = np.nonzero(vis)
-        zz0, zz1 = z0[bi][:, None], z1[bi][:, None]
-        p, qq = foot[bi, fi], q[bi, fi]
-        side_v = np.stack([np.concatenate([p, zz0], 1), np.concatenate([qq, zz0], 1),
-                           np.concatenate([qq, zz1], 1), np.concatenate([p, zz1], 1)], 1)
-        side_n = np.concatenate([nrm[bi, fi], np.zeros((len(bi), 1))], 1)
-        side_col = B["col"][bi]
         ti = np.nonzero((cam_xyz[2] > z1 + 1e-6) & ~B["no_top"] & ~B["hide"])[0]
-        top_v = np.concatenate([foot[ti], np.repeat(z1[ti, None, None], 4, 1)], -1)
         bo = np.nonzero((cam_xyz[2] < z0 - 1e-6) & (z0 > 0.01))[0]
-        bot_v = np.concatenate([foot[bo][:, ::-1], np.repeat(z0[bo, None, None], 4, 1)], -1)
-        V = np.concatenate([side_v, top_v, bot_v])
-        N = np.concatenate([side_n, np.tile([0.0, 0, 1], (len(ti), 1)),
-                            np.tile([0.0, 0, -1], (len(bo), 1))])
-        C = np.concatenate([side_col, B["top"][ti], B["col"][bo]])
-        box_of = np.concatenate([bi, ti, bo])
-        emit = np.zeros(len(V), bool)
-        emit[len(bi) + len(ti):] = B["emit_bot"][bo]
-        sub = np.zeros(len(V))
+        ns, nt, nbt = len(bi), len(ti), len(bo)
+        dk = np.zeros(0, int)
         if D is not None and len(D["box"]):
             dv = vis[D["box"], D["face"]] & (D["s1"] > D["s0"]) & (D["z1"] > D["z0"]) \
                 & D["show"]
-            k = np.nonzero(dv)[0]
-            if len(k):
-                db, df = D["box"][k], D["face"][k]
-                p, e_, n_ = foot[db, df], e[db, df], nrm[db, df]
-                a = p + e_ * D["s0"][k, None] + n_ * 0.012
-                b = p + e_ * D["s1"][k, None] + n_ * 0.012
-                dz0, dz1 = D["z0"][k, None], D["z1"][k, None]
-                dV = np.stack([np.concatenate([a, dz0], 1), np.concatenate([b, dz0], 1),
-                               np.concatenate([b, dz1], 1), np.concatenate([a, dz1], 1)], 1)
-                V = np.concatenate([V, dV])
-                N = np.concatenate([N, np.concatenate([n_, np.zeros((len(k), 1))], 1)])
-                C = np.concatenate([C, D["col"][k]])
-                box_of = np.concatenate([box_of, db])
-                emit = np.concatenate([emit, D["emit"][k]])
-                sub = np.concatenate([sub, np.ones(len(k))])
+            dk = np.nonzero(dv)[0]
+        nd = len(dk)
+        F = ns + nt + nbt + nd
+        V = np.empty((F, 4, 3))
+        N = np.zeros((F, 3))
+        C = np.empty((F, 3))
+        box_of = np.empty(F, int)
+        emit = np.zeros(F, bool)
+        sub = np.zeros(F)
+        # side faces
+        p, qq = foot[bi, fi], q[bi, fi]
+        a0, a1 = z0[bi], z1[bi]
+        V[:ns, 0, :2] = p
+        V[:ns, 0, 2] = a0
+        V[:ns, 1, :2] = qq
+        V[:ns, 1, 2] = a0
+        V[:ns, 2, :2] = qq
+        V[:ns, 2, 2] = a1
+        V[:ns, 3, :2] = p
+        V[:ns, 3, 2] = a1
+        N[:ns, 0] = nx[bi, fi]
+        N[:ns, 1] = ny[bi, fi]
+        C[:ns] = B["col"][bi]
+        box_of[:ns] = bi
+        # tops and bottoms
+        o = ns
+        V[o:o + nt, :, :2] = foot[ti]
+        V[o:o + nt, :, 2] = z1[ti, None]
+        N[o:o + nt, 2] = 1.0
+        C[o:o + nt] = B["top"][ti]
+        box_of[o:o + nt] = ti
+        o += nt
+        V[o:o + nbt, :, :2] = foot[bo][:, ::-1]
+        V[o:o + nbt, :, 2] = z0[bo, None]
+        N[o:o + nbt, 2] = -1.0
+        C[o:o + nbt] = B["col"][bo]
+        box_of[o:o + nbt] = bo
+        emit[o:o + nbt] = B["emit_bot"][bo]
+        o += nbt
+        if nd:
+            db, df = D["box"][dk], D["face"][dk]
+            p, e_ = foot[db, df], e[db, df]
+            n_ = np.stack([nx[db, df], ny[db, df]], -1)
+            s0, s1 = D["s0"][dk, None], D["s1"][dk, None]
+            pa = p + e_ * s0 + n_ * 0.012
+            pb = p + e_ * s1 + n_ * 0.012
+            dz0, dz1 = D["z0"][dk], D["z1"][dk]
+            V[o:, 0, :2] = pa
+            V[o:, 0, 2] = dz0
+            V[o:, 1, :2] = pb
+            V[o:, 1, 2] = dz0
+            V[o:, 2, :2] = pb
+            V[o:, 2, 2] = dz1
+            V[o:, 3, :2] = pa
+            V[o:, 3, 2] = dz1
+            N[o:, :2] = n_
+            C[o:] = D["col"][dk]
+            box_of[o:] = db
+            emit[o:] = D["emit"][dk]
+            sub[o:] = 1.0
         # shading
-        cen = V.mean(1)
-        light = L.ambient_bgr[None] * (0.8 + 0.2 * N[:, 2:3]) \
-            + L.sun_bgr[None] * np.maximum(0.0, N @ L.sun_dir)[:, None]
+        cen = (V[:, 0] + V[:, 1] + V[:, 2] + V[:, 3]) * 0.25
+        nz = N[:, 2:3]
+        sd = L.sun_dir
+        ndots = np.maximum(0.0, N[:, 0] * sd[0] + N[:, 1] * sd[1] + N[:, 2] * sd[2])
+        light = L.ambient_bgr[None] * (0.8 + 0.2 * nz) + L.sun_bgr[None] * ndots[:, None]
         if L.night > 0.05:
             c, s = math.cos(snap.ego_yaw), math.sin(snap.ego_yaw)
-            hl = np.array([snap.ego_xy[0] + 2.2 * c, snap.ego_xy[1] + 2.2 * s, 0.7])
-            v = cen - hl
-            r = np.linalg.norm(v, axis=1)
-            cosang = (v[:, 0] * c + v[:, 1] * s) / np.maximum(r, 1e-6)
-            phi = np.arccos(np.clip(cosang, -1, 1))
-            facing = np.maximum(0.0, -(N * v).sum(1) / np.maximum(r, 1e-6))
+            hx = cen[:, 0] - (snap.ego_xy[0] + 2.2 * c)
+            hy = cen[:, 1] - (snap.ego_xy[1] + 2.2 * s)
+            hz = cen[:, 2] - 0.7
+            r = np.maximum(np.sqrt(hx * hx + hy * hy + hz * hz), 1e-6)
+            phi = np.arccos(np.clip((hx * c + hy * s) / r, -1, 1))
+            facing = np.maximum(0.0, -(N[:, 0] * hx + N[:, 1] * hy + N[:, 2] * hz) / r)
             hl_i = np.clip(1 - phi / 0.6, 0, 1) ** 1.5 / (1 + (r / 16.0) ** 2) * (0.3 + facing)
-            light = light + L.night * 1.4 * hl_i[:, None]
-        col = C * light
-        col = np.where(emit[:, None], C, col)
-        dist = np.linalg.norm(cen - cam_xyz, axis=1)
-        T = np.exp(-L.fog_beta * np.maximum(0.0, dist - L.fog_start))[:, None]
-        T = np.where(emit[:, None], np.sqrt(T), T)
+            light = light + (L.night * 0.8 * hl_i)[:, None]
+        col = np.where(emit[:, None], C, C * light)
+        dx, dy, dz = cen[:, 0] - cam_xyz[0], cen[:, 1] - cam_xyz[1], cen[:, 2] - cam_xyz[2]
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        T = np.exp(-L.fog_beta * np.maximum(0.0, dist - L.fog_start))
+        T = np.where(emit, np.sqrt(T), T)[:, None]
         col = col * T + L.fog_bgr[None] * (1 - T)
         key = rank[B["obj"][box_of]] * 16.0 + B["level"][box_of] * 4.0 + sub
         order = np.argsort(key, kind="stable")
@@ -679,7 +744,6 @@ class CameraRenderer:
 
     # -------------------------------------------------------------------------- render
     def render(self, snap: Snapshot, weather: Weather | None = None) -> dict:
-        import time
         prof = self.profile
         t0 = time.perf_counter()
         w = weather or self.weather
@@ -690,8 +754,11 @@ class CameraRenderer:
         c, s = math.cos(yaw), math.sin(yaw)
         imgs = {}
         t1 = time.perf_counter()
+        t_sky = 0.0
+        self._tb = {}
         # sky and ground
         g = self.ground
+        ts = time.perf_counter()
         for ci, cd in enumerate(self._cams):
             cam = cd["cam"]
             img = np.empty((cd["H"], cd["W"], 3), np.uint8)
@@ -703,6 +770,8 @@ class CameraRenderer:
                 off = int(round((-wyaw / (2 * math.pi)) * P)) % P
                 img[:vg0] = cm["sky"][:, off:off + cd["W"]]
                 self._sun(img, cd, cam, ego_xy, yaw, L)
+            tg = time.perf_counter()
+            t_sky += tg - ts
             if vg0 < cd["H"]:
                 M = cam.world_to_cam_matrix(ego_xy, yaw)
                 Hw = cd["K"] @ M[:, [0, 1, 3]]                     # world ground -> image
@@ -741,6 +810,7 @@ class CameraRenderer:
                                              borderMode=cv2.BORDER_CONSTANT)
                     cv2.add(gv, cm["R"], dst=gv, mask=mk)
             imgs[cam.name] = img
+            ts = time.perf_counter()
         t2 = time.perf_counter()
         # boxes
         n_faces = self._draw_boxes(imgs, snap, ego_xy, yaw, L)
@@ -754,9 +824,10 @@ class CameraRenderer:
                 cv2.add(im, layers[(k + ci) % len(layers)], dst=im)
         t4 = time.perf_counter()
         if prof:
-            self.stage_ms = {"weather_maps": (t1 - t0) * 1e3, "sky_ground": (t2 - t1) * 1e3,
-                             "boxes": (t3 - t2) * 1e3, "rain": (t4 - t3) * 1e3,
-                             "faces": n_faces}
+            self.stage_ms = {"weather_maps": (t1 - t0) * 1e3, "sky": t_sky * 1e3,
+                             "ground": (t2 - t1 - t_sky) * 1e3, "boxes": (t3 - t2) * 1e3,
+                             **{"boxes_" + k: v * 1e3 for k, v in self._tb.items()},
+                             "rain": (t4 - t3) * 1e3, "faces_drawn": n_faces}
         return imgs
 
     def _sun(self, img, cd, cam, ego_xy, yaw, L: Lighting):
@@ -791,15 +862,26 @@ class CameraRenderer:
         roi = img[ya:yb, xa:xb]
         cv2.add(roi, spr[ya - y0:yb - y0, xa - x0:xb - x0], dst=roi)
 
+    def _world_to_cams(self, ego_xy, yaw, cam_ids):
+        """(C,3,4) world -> camera matrices for this ego pose."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        T = np.array([[c, s, 0, 0], [-s, c, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+        T[:2, 3] = -T[:2, :2] @ ego_xy
+        return np.stack([(self._cams[i]["T"] @ T)[:3] for i in cam_ids])
+
     def _draw_boxes(self, imgs, snap, ego_xy, yaw, L: Lighting) -> int:
         c, s = math.cos(yaw), math.sin(yaw)
         ce = self._centre_ego
         centre = ego_xy + np.array([c * ce[0] - s * ce[1], s * ce[0] + c * ce[1]])
+        tc0 = time.perf_counter()
         got = self._collect(snap, centre, yaw, L.night)
+        tc1 = time.perf_counter()
         if got is None:
             return 0
         B, D, obj_foot = got
         rank = self._order(centre, yaw, obj_foot)
+        tc2 = time.perf_counter()
+        t_faces = 0.0
         groups = [(list(range(len(self._cams))), ce)] if self._shared_centre else \
             [([i], cd["cam"].position) for i, cd in enumerate(self._cams)]
         total = 0
@@ -808,47 +890,63 @@ class CameraRenderer:
                            ego_xy[1] + s * pos_ego[0] + c * pos_ego[1], pos_ego[2]])
             if not self._shared_centre:
                 rank = self._order(cw[:2], yaw, obj_foot)
+            tf = time.perf_counter()
             V, col, _ = self._faces(B, D, rank, cw, L, snap)
+            t_faces += time.perf_counter() - tf
+            if not len(V):
+                continue
             cols = col.tolist()
-            flat = V.reshape(-1, 3)
-            for ci in cam_ids:
+            nf = len(V)
+            nc = len(cam_ids)
+            M = self._world_to_cams(ego_xy, yaw, cam_ids)                  # (C,3,4)
+            # vertex-major layout (C, 3 coords, 4 vertices, F): reductions over vertices are
+            # plain element-wise ops (fast), not tiny last-axis reductions
+            Vt = V.transpose(2, 1, 0).reshape(3, 4 * nf)                   # (3, 4F)
+            pc = (M[:, :, :3] @ Vt + M[:, :, 3:]).reshape(nc, 3, 4, nf)
+            x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]                         # (C, 4, F)
+            tu = np.array([self._cams[i]["tan_u"] for i in cam_ids])[:, None, None]
+            tv = np.array([self._cams[i]["tan_v"] for i in cam_ids])[:, None, None]
+            tz, vz = tu * z, tv * z
+            out = ((z.max(1) < NEAR) | ((x - tz).min(1) > 0) | ((x + tz).max(1) < 0)
+                   | ((y - vz).min(1) > 0) | ((y + vz).max(1) < 0))
+            easy = z.min(1) >= NEAR
+            f = np.array([self._cams[i]["f"] for i in cam_ids])[:, None, None]
+            cx = np.array([self._cams[i]["cx"] for i in cam_ids])[:, None, None]
+            cy = np.array([self._cams[i]["cy"] for i in cam_ids])[:, None, None]
+            zi = f / np.maximum(z, NEAR)
+            u = np.clip(x * zi + cx, -1e6, 1e6)
+            v = np.clip(y * zi + cy, -1e6, 1e6)
+            u1, v1 = u[:, [1, 2, 3, 0]], v[:, [1, 2, 3, 0]]
+            area = 0.5 * np.abs((u * v1 - u1 * v).sum(1))
+            pts = np.empty((nc, nf, 4, 2), np.int32)
+            pts[..., 0] = np.round(u * (1 << SHIFT)).transpose(0, 2, 1)
+            pts[..., 1] = np.round(v * (1 << SHIFT)).transpose(0, 2, 1)
+            keep = ~out & (~easy | (area >= MIN_AREA))
+            fill = cv2.fillConvexPoly
+            for k, ci in enumerate(cam_ids):
                 cd = self._cams[ci]
-                cam = cd["cam"]
-                M = cam.world_to_cam_matrix(ego_xy, yaw)
-                pc = (flat @ M[:, :3].T + M[:, 3]).reshape(-1, 4, 3)
-                x, y, z = pc[..., 0], pc[..., 1], pc[..., 2]
-                tu, tv = cd["tan_u"], cd["tan_v"]
-                out = ((z < NEAR).all(1) | (x > tu * z).all(1) | (-x > tu * z).all(1)
-                       | (y > tv * z).all(1) | (-y > tv * z).all(1))
-                easy = ((z >= NEAR) & (np.abs(x) <= GUARD * z) & (np.abs(y) <= GUARD * z)).all(1)
-                f, cx, cy = cd["f"], cd["cx"], cd["cy"]
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    zi = 1.0 / z
-                    uv = np.stack([f * x * zi + cx, f * y * zi + cy], -1)
-                uv = np.nan_to_num(uv)
-                un, vn = np.roll(uv[..., 0], -1, 1), np.roll(uv[..., 1], -1, 1)
-                area = 0.5 * np.abs((uv[..., 0] * vn - un * uv[..., 1]).sum(1))
-                pts = np.round(uv * (1 << SHIFT)).astype(np.int32)
-                img = imgs[cam.name]
-                keep = ~out & (~easy | (area >= MIN_AREA))
-                idx = np.nonzero(keep)[0]
-                fill = cv2.fillConvexPoly
-                hard = set(np.nonzero(keep & ~easy)[0].tolist())
+                img = imgs[cd["cam"].name]
+                idx = np.nonzero(keep[k])[0].tolist()
+                hard = np.nonzero(keep[k] & ~easy[k])[0].tolist()
+                pk = pts[k]
                 if not hard:
-                    for p_, c_ in zip(pts[idx], [cols[i] for i in idx.tolist()]):
-                        fill(img, p_, c_, cv2.LINE_8, SHIFT)
+                    for i in idx:
+                        fill(img, pk[i], cols[i], cv2.LINE_8, SHIFT)
                 else:
-                    for i in idx.tolist():
+                    hard = set(hard)
+                    fk, cxk, cyk = cd["f"], cd["cx"], cd["cy"]
+                    for i in idx:
                         if i not in hard:
-                            fill(img, pts[i], cols[i], cv2.LINE_8, SHIFT)
+                            fill(img, pk[i], cols[i], cv2.LINE_8, SHIFT)
                             continue
-                        poly = _clip_poly(pc[i])
+                        poly = _clip_near(pc[k, :, :, i].T.tolist())
                         if len(poly) >= 3:
-                            q = np.stack([f * poly[:, 0] / poly[:, 2] + cx,
-                                          f * poly[:, 1] / poly[:, 2] + cy], -1)
-                            fill(img, np.round(q * (1 << SHIFT)).astype(np.int32), cols[i],
-                                 cv2.LINE_8, SHIFT)
+                            q = [(int(round((fk * a / cc + cxk) * 16)),
+                                  int(round((fk * b / cc + cyk) * 16))) for a, b, cc in poly]
+                            fill(img, np.array(q, np.int32), cols[i], cv2.LINE_8, SHIFT)
                 total += len(idx)
+        self._tb = {"collect": tc1 - tc0, "order": tc2 - tc1, "faces": t_faces,
+                    "raster": time.perf_counter() - tc2 - t_faces}
         return total
 
 

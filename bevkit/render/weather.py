@@ -16,9 +16,10 @@ read the same way:
 | wind_intensity | 0..100 | slants the rain streaks |
 
 `sample_weather(rng)` draws an episode's start weather (a preset plus jitter), and
-`Weather.drift(rng, dt)` moves it during the episode: the sun turns slowly and the storm
-parameters follow mean-reverting random walks with wetness following the rain (like CARLA's
-`dynamic_weather.py`, but random and seeded). `Weather.lighting()` derives what the renderer
+`Weather.drift(rng, dt)` moves it during the episode: the sun's azimuth turns 0.25 deg/s and
+its altitude, the clouds, fog and wind follow bounded random walks (a few units a minute); rain
+drifts slowly down, clouds stay above the rain, wetness follows the rain (drying slowly) and
+puddles follow wetness (like CARLA's `dynamic_weather.py`, but random and seeded). `Weather.lighting()` derives what the renderer
 uses (sun direction and colour, ambient, sky and fog colours, night factor).
 """
 
@@ -72,9 +73,15 @@ class Weather:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
-    def key(self, quantum: float = 1.0) -> tuple:
-        """Quantised parameters: renderer caches (sky, ground light maps) are keyed on this."""
-        return tuple(round(getattr(self, k) / quantum) for k in _RANGES)
+    def key(self, angle_step: float = 1.0, step: float = 2.5) -> tuple:
+        """Quantised parameters (angles to `angle_step` degrees, the rest to `step` units):
+        the renderer's light maps and sky are cached on this, so slow drift costs a rebuild
+        only every few seconds of simulated time."""
+        out = ["maps"]
+        for k in _RANGES:
+            q = angle_step if k.startswith("sun_") else step
+            out.append(int(round(getattr(self, k) / q)))
+        return tuple(out)
 
     # dynamics --------------------------------------------------------------------------
     @classmethod
@@ -99,8 +106,8 @@ class Weather:
             cloud = min(100.0, rain + 5.0)
         wet_target = max(rain, self.wetness * 0.999)
         wet = min(100.0, max(0.0, self.wetness + (wet_target - self.wetness) * min(1.0, 0.05 * k)))
-        deposits = min(100.0, max(0.0, self.precipitation_deposits
-                                  + (0.6 * rain - self.precipitation_deposits) * min(1.0, 0.01 * k)))
+        dep = self.precipitation_deposits
+        deposits = min(100.0, max(0.0, dep + (0.6 * rain - dep) * min(1.0, 0.01 * k)))
         fog = ou(self.fog_density, self.fog_density, 0.0, 0.5)
         wind = ou(self.wind_intensity, self.wind_intensity, 0.0, 1.0)
         return replace(self, sun_altitude_angle=alt, sun_azimuth_angle=az, cloudiness=cloud,

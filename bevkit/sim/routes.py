@@ -111,11 +111,6 @@ class Route:
 
     def extend(self, seq: list[int], s_start: float = 0.0):
         """Append a lane sequence (its first lane continues the route's last)."""
-        if self.lane_seq and seq[0] == self.lane_seq[-1]:
-            seq = seq[1:]
-            s_start = 0.0
-        if not seq:
-            return
         p, ln = _dense(self.town, seq, s_start)
         if len(self.points):
             # continue the 1 m spacing across the seam
@@ -145,13 +140,20 @@ def random_goal(town: Town, rng: np.random.Generator, start: int) -> int:
             return g
 
 
+def extend_random(route: Route, rng: np.random.Generator) -> None:
+    """Append a plan to a random goal, starting from a successor of the route's last lane (the
+    dense route already runs to that lane's end)."""
+    town = route.town
+    succ = town.successors[route.lane_seq[-1]]
+    start = int(succ[rng.integers(len(succ))])
+    seq = plan_lanes(town, start, random_goal(town, rng, start))
+    route.extend(seq, 0.0)
+
+
 def make_route(town: Town, rng: np.random.Generator, start_lane: int, start_s: float,
                min_length: float) -> Route:
     route = Route(town)
-    lane, s = start_lane, start_s
+    route.extend(plan_lanes(town, start_lane, random_goal(town, rng, start_lane)), start_s)
     while route.length < min_length:
-        goal = random_goal(town, rng, lane)
-        seq = plan_lanes(town, lane, goal)
-        route.extend(seq, s)
-        lane, s = goal, 0.0
+        extend_random(route, rng)
     return route

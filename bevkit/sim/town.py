@@ -27,6 +27,7 @@ LANE_WIDTH = 3.5
 SIDEWALK_WIDTH = 2.5
 CROSSWALK_WIDTH = 3.0
 SAMPLE_DS = 0.5          # lane sampling step of the fast path [m]
+STOP_SETBACK = 2.0       # stop line before the mouth of a junction [m]
 INDEX_CELL = 8.0         # spatial-index cell [m]
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -324,6 +325,17 @@ def _polyline_min_dist(a: np.ndarray, b: np.ndarray) -> float:
     return float(d.min())
 
 
+def _paths_conflict(a, ha, b, hb) -> bool:
+    """Two lane paths conflict when they come within a car width, or within a car length
+    while at an angle (boxes turning past each other sweep their corners out)."""
+    d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    if d.min() < 2.6:
+        return True
+    ang = np.abs(wrap_angle(ha[:, None] - hb[None, :]))
+    angled = (ang > math.radians(20)) & (ang < math.radians(160))
+    return bool((angled & (d < 6.0)).any())
+
+
 class _Builder:
     def __init__(self, layout: Layout):
         self.L = layout
@@ -409,7 +421,10 @@ class _Builder:
                 bulge = r.bulge if a == r.a else -r.bulge
                 pa, pb = self.node_xy[a], self.node_xy[b]
                 d = (pb - pa) / np.linalg.norm(pb - pa)
-                p0, p1 = pa + d * self.clear[a], pb - d * self.clear[b]
+                # stop lines sit STOP_SETBACK before the mouth so turning traffic clears
+                # the noses of cars waiting there
+                setback = STOP_SETBACK if self.kind[b] in ("signal", "yield") else 0.0
+                p0, p1 = pa + d * self.clear[a], pb - d * (self.clear[b] + setback)
                 ids = []
                 for k in range(r.lanes):
                     off = -(k + 0.5) * LANE_WIDTH          # right of the centre line
@@ -420,7 +435,11 @@ class _Builder:
                         lane = hwenv.straight_lane(p0 + n * off, p1 + n * off, LANE_WIDTH,
                                                    left, right, L.speed_limit)
                     else:
-                        c, rad, ph0, ph1, ccw = hwenv.arc_through(p0, p1, bulge)
+                        # the arc through both mouths (shared by both directions)
+                        c, rad, ph0, ph1, ccw = hwenv.arc_through(
+                            p0, pb - d * self.clear[b], bulge)
+                        if setback:  # shorten the arc at its end by the setback
+                            ph1 = ph1 - np.sign(ph1 - ph0) * setback / rad
                         # right of travel (off < 0) is away from the centre when turning
                         # counter-clockwise, towards it when turning clockwise
                         lane_r = rad - off if ccw else rad + off
@@ -557,7 +576,7 @@ class _Builder:
                 c = self.add_lane(self.index[lid][1], self.index[entry_lane][0], lane, road=-1,
                                   junction=jid, src=lid, dst=entry_lane, node=n)
                 self.junctions[jid].connectors.append(c)
-            for lid in self.road_dirs[dr_out][3]:
+            for lid in self.road_dirs[dr_out][3][-1:]:  # exits lead into the curb lane
                 ln = self.lanes[exit_lane]
                 p0, h0 = np.asarray(ln.position(ln.length, 0)), float(ln.heading_at(ln.length))
                 p1, h1 = self._heading_start(lid)
@@ -665,9 +684,12 @@ class _Builder:
         ring = set(getattr(self, "ring_lanes", []))
         for j in self.junctions:
             members = list(j.connectors)
-            others = members + [r for r in ring if np.linalg.norm(
+            # ring arcs and roundabout exits near this junction are held by whoever is on them
+            others = members + [r for r in range(nl) if r not in members and (
+                r in ring or self.lane_meta[r].get("junction") == -1) and np.linalg.norm(
                 table.pts[table.offsets[r]] - j.centre) < j.radius + 10]
             poly = {i: table.pts[table.offsets[i]:table.offsets[i + 1]] for i in others}
+            head = {i: table.heading[table.offsets[i]:table.offsets[i + 1]] for i in others}
             for a in members:
                 src_a, dst_a = self.lane_meta[a]["src"], self.lane_meta[a]["dst"]
                 conf, sib = [], []
@@ -685,7 +707,7 @@ class _Builder:
                         continue
                     if b in ring and b == dst_a:
                         continue
-                    if _polyline_min_dist(poly[a], poly[b]) < 2.6:
+                    if _paths_conflict(poly[a], head[a], poly[b], head[b]):
                         conf.append(b)
                 conflicts[a] = np.asarray(sorted(conf), np.int64)
                 siblings[a] = np.asarray(sorted(sib), np.int64)

@@ -29,6 +29,7 @@ DELTA = IDMVehicle.DELTA                       # 4.0
 MIN_GAP = 2.5            # bumper-to-bumper standstill gap [m] (highway-env: 5 m for 5 m cars)
 EMERGENCY_DECEL = 8.0
 TURN_SPEED = 5.0         # speed cap on turning connectors [m/s]
+RING_HOLD_M = 35.0       # a circulating vehicle holds this much ring ahead of it
 GRANT_RANGE = 14.0       # a vehicle asks for its junction grant this close to the stop line
 KEY = 1.0e5              # sort key stride per lane
 KINDS = (  # name, share, length range, width range, height
@@ -70,6 +71,11 @@ class Traffic:
         self.rng = rng
         T = town.lanes
         self.cap = self._speed_caps()
+        self._on_ring = np.array([bool(town.road_of_lane[i] < 0 and not town.is_connector[i]
+                                       and town.lanes.index[i][0].startswith("ring:"))
+                                  for i in range(len(T))])
+        self._ring_entry = np.array([bool(town.is_connector[i] and self._on_ring[
+            town.successors[i][0]]) for i in range(len(T))])
         kinds = rng.choice(len(KINDS), size=n, p=[k[1] for k in KINDS])
         self.kind = kinds.astype(np.int64)
         self.length = np.array([rng.uniform(*KINDS[k][2]) for k in kinds])
@@ -168,6 +174,16 @@ class Traffic:
         use = ok & (g < gap) & (g > -L)
         gap = np.where(use, g, gap)
         dv = np.where(use, self.speed - b_v[i], dv)
+        # mid lane change, the lane being left still has the vehicle's tail in it
+        changing = np.abs(self.lat) > 0.3
+        if changing.any():
+            origin = np.where(self.lat < 0, town.right_of[self.lane], town.left_of[self.lane])
+            origin = np.where(changing & (origin >= 0), origin, -1)
+            i, ok = self._first_blocker(keys, origin, self.s - L / 2 + 1e-6)
+            g = b_s[i] - front
+            use = ok & (origin >= 0) & (g < gap) & (g > -L)
+            gap = np.where(use, g, gap)
+            dv = np.where(use, self.speed - b_v[i], dv)
         rem = T.length[self.lane] - front
         nxt = self.next
         i, ok = self._first_blocker(keys, nxt, -1e3)
@@ -181,15 +197,25 @@ class Traffic:
         use = ok & (g < gap)
         gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
 
-        # vehicles finishing a connector block others heading into the lane they merge into
-        for m in np.flatnonzero(town.is_connector[self.lane]
-                                & (self.s > T.length[self.lane] - 12.0)):
-            dst = town.successors[self.lane[m]][0]
-            rear = self.s[m] - L[m] / 2 - T.length[self.lane[m]]
-            j = (nxt == dst) & (self.lane != self.lane[m])
-            g = rem + rear
-            use = j & (g < gap)
-            gap, dv = np.where(use, g, gap), np.where(use, self.speed - self.speed[m], dv)
+        # merges: vehicles on different lanes heading into the same lane take turns; each
+        # follows the rear of whoever is nearer to the merge point
+        close = np.flatnonzero(rem < 40.0)
+        if close.size > 1:
+            groups: dict[int, list[int]] = {}
+            for k in close:
+                groups.setdefault(int(nxt[k]), []).append(int(k))
+            for members in groups.values():
+                if len(members) < 2 or len({int(self.lane[k]) for k in members}) < 2:
+                    continue
+                members.sort(key=lambda k: rem[k])
+                for pos, j in enumerate(members[1:], 1):
+                    lead = next((m for m in reversed(members[:pos])
+                                 if self.lane[m] != self.lane[j]), None)
+                    if lead is None:
+                        continue
+                    g = rem[j] - (rem[lead] + L[lead])
+                    if g < gap[j]:
+                        gap[j], dv[j] = g, self.speed[j] - self.speed[lead]
 
         # vehicles that just took a diverging connector still lead those behind them
         for m in np.flatnonzero(town.is_connector[self.lane] & (self.s < L + 5.0)):
@@ -235,10 +261,16 @@ class Traffic:
         held = np.zeros(len(T), np.int64)
         np.add.at(held, self.lane, 1)
         np.add.at(held, self.next[self.granted], 1)
-        # vehicles about to leave a ring arc hold the lane they continue into
+        # vehicles circulating a roundabout hold the ring ahead of them for RING_HOLD_M
         rem = T.length[self.lane] - self.s
-        soon = (town.road_of_lane[self.lane] < 0) & ~town.is_connector[self.lane] & (rem < 30)
-        np.add.at(held, self.next[soon], 1)
+        circulating = self._on_ring | self._ring_entry
+        for k in np.flatnonzero(circulating[self.lane] & (rem < RING_HOLD_M)):
+            frontier = [(int(self.next[k]), float(rem[k]))]
+            while frontier:  # every ring arc and exit it may take within RING_HOLD_M
+                lane, ahead = frontier.pop()
+                held[lane] += 1
+                if circulating[lane] and ahead + T.length[lane] < RING_HOLD_M:
+                    frontier += [(s, ahead + T.length[lane]) for s in town.successors[lane]]
         if ego_lane >= 0:
             held[ego_lane] += 1
             if ego_next >= 0:

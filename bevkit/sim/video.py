@@ -21,17 +21,6 @@ from bevkit.sim.follower import RouteFollower
 from bevkit.sim.world import World
 
 
-def _weather(name: str | None, rng):
-    from bevkit.render import weather as W
-    if name in (None, "random"):
-        return W.sample_weather(rng)
-    try:
-        return W.preset(name)
-    except (KeyError, ValueError):
-        raise BevkitError(f"unknown weather '{name}'; choose one of "
-                          f"{', '.join(sorted(W.PRESETS))} or random") from None
-
-
 def _camera_row(cam_renderer, snap, weather, width):
     from bevkit.render.scene import montage
     img = montage(cam_renderer.render(snap, weather))
@@ -43,15 +32,14 @@ def write_sim_video(town: str, cfg: Config, seed: int, seconds: float, out: Path
                     cameras: bool = False, weather: str | None = None) -> dict:
     if seconds <= 0:
         raise BevkitError("--seconds must be positive")
-    world = World(town, cfg, seed=seed)
+    world = World(town, cfg, seed=seed, weather=weather)
     grid = BevGrid(cfg.bev.size_px, cfg.bev.px_per_m)
     bev = BevRenderer(world.town, grid, cfg.sim.light_range_m)
     composer = VideoComposer(world.town, grid, renderer=bev)
     follower = RouteFollower(cfg.sim.target_speed_mps)
-    cam = wx = None
+    cam = None
     if cameras:
         from bevkit.render.scene import CameraRenderer
-        wx = _weather(weather, np.random.default_rng(seed))
         cam = CameraRenderer(world.town, seed=seed)
     counts = Counter()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -64,9 +52,8 @@ def write_sim_video(town: str, cfg: Config, seed: int, seconds: float, out: Path
             frame = composer.frame(snap, text=[f"red light: {'yes' if snap.affected_by_red else 'no'}"],
                                    town_name=town)
             if cam is not None:
-                if hasattr(wx, "drift"):
-                    wx = wx.drift(world.rng, cfg.sim.dt) or wx
-                frame = np.vstack([_camera_row(cam, snap, wx, frame.shape[1]), frame])
+                frame = np.vstack([_camera_row(cam, snap, world.weather, frame.shape[1]),
+                                   frame])
             vw.write(frame)
     return {"out": str(out), "town": town, "seconds": seconds, "frames": steps,
             "route_completed_m": world.route_completed_m, "events": dict(counts),
@@ -76,15 +63,15 @@ def write_sim_video(town: str, cfg: Config, seed: int, seconds: float, out: Path
 def write_camera_montage(town: str, cfg: Config, seed: int, weather: str, out: Path,
                          warmup_s: float = 5.0) -> None:
     from bevkit.render.scene import CameraRenderer, montage
-    world = World(town, cfg, seed=seed)
+    world = World(town, cfg, seed=seed, weather=weather)
     follower = RouteFollower(cfg.sim.target_speed_mps)
     for _ in range(int(warmup_s / cfg.sim.dt)):
         world.step(follower(world))
     snap = world.snapshot()
     grid = BevGrid(cfg.bev.size_px, cfg.bev.px_per_m)
-    bev_img = colourise(BevRenderer(world.town, grid, cfg.sim.light_range_m).layers(snap))
-    wx = _weather(weather, np.random.default_rng(seed))
-    images = CameraRenderer(world.town, seed=seed).render(snap, wx)
+    bev_img = colourise(BevRenderer(world.town, grid, cfg.sim.light_range_m).layers(snap), grid,
+                        snap.ego_size)
+    images = CameraRenderer(world.town, seed=seed).render(snap, world.weather)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), montage(images, bev_img)):
         raise BevkitError(f"could not write '{out}'; use a .png or .jpg path in a writable folder")

@@ -17,10 +17,11 @@ from bevkit.sim.infractions import InfractionMonitor
 from bevkit.sim.layouts import get_town
 from bevkit.sim.lights import LightCycles
 from bevkit.sim.pedestrians import Pedestrians
-from bevkit.sim.routes import Route, make_route, plan_lanes, random_goal
+from bevkit.sim.routes import extend_random, make_route
 from bevkit.sim.sensors import Sensors, targets_in_ego
 from bevkit.sim.state import Snapshot
 from bevkit.sim.traffic import Obstacles, Traffic
+from bevkit.render.weather import preset, sample_weather
 from bevkit.sim.town import RED
 
 ROUTE_AHEAD_M = 80
@@ -52,7 +53,8 @@ def resolve_density(town, cfg: Config, rng, training: bool) -> tuple[int, int]:
 
 class World:
     def __init__(self, town: str, cfg: Config | None = None, seed: int = 0,
-                 training: bool = False, route_mode: str | None = None):
+                 training: bool = False, route_mode: str | None = None,
+                 weather: str | None = None):
         self.cfg = cfg or get_config("cpu")
         self.town = get_town(town)
         self.training = training
@@ -60,6 +62,9 @@ class World:
         if self.route_mode not in ("endless", "route"):
             raise BevkitError(f"unknown route mode '{self.route_mode}'; use endless or route")
         self.lights = LightCycles(self.town)
+        self.weather_name = None if weather in (None, "random") else weather
+        if self.weather_name:
+            preset(self.weather_name)  # fail early on an unknown name
         self.reset(seed)
 
     # -- episode -------------------------------------------------------------------------------
@@ -95,6 +100,10 @@ class World:
         self.sensors = Sensors(town.geo, cfg.sim.gnss_sigma_m, self.rng)
         self.monitor = InfractionMonitor(town, cfg.sim.blocked_time_s, self.dt)
         self.light_state = self.lights.state(self.t)
+        # weather has its own random stream, so traffic does not depend on it
+        self.weather_rng = np.random.default_rng([seed, 7])
+        self.weather = (preset(self.weather_name) if self.weather_name
+                        else sample_weather(self.weather_rng))
         self.events: list[dict] = []
         self.reading = self.sensors.read(self.ego.position, self.ego.heading, 0.0, self.dt)
         return self
@@ -110,6 +119,7 @@ class World:
         self.ego.apply(control, self.dt, self.cfg.sim.substeps)
         self.t = round(self.t + self.dt, 6)
         self.light_state = self.lights.state(self.t)
+        self.weather = self.weather.drift(self.weather_rng, self.dt)
         self.peds.step(self.dt, self.light_state)
         self.traffic.step(self.dt, self.light_state, self._obstacles(),
                           ego_lane=self.ego.lane_id if self._ego_in_junction() else -1)
@@ -151,9 +161,7 @@ class World:
     def _advance_route(self):
         r = self.route
         if self.route_mode == "endless" and len(r.points) - self.progress < ENDLESS_EXTEND_BELOW_M:
-            last = r.lane_seq[-1]
-            goal = random_goal(self.town, self.rng, last)
-            r.extend(plan_lanes(self.town, last, goal))
+            extend_random(r, self.rng)
         lo, hi = self.progress, min(len(r.points), self.progress + 40)
         d = np.hypot(*(r.points[lo:hi] - self.ego.position).T)
         if d.size:
