@@ -73,9 +73,36 @@ def cmd_sim_cameras(args) -> int:
     return 0
 
 
+def cmd_collect(args) -> int:
+    from bevkit.data.collect import cli_collect
+    return cli_collect(args)
+
+
+def cmd_dataset(args) -> int:
+    from bevkit.data import tools
+    return {"info": tools.cli_info, "validate": tools.cli_validate,
+            "show": tools.cli_show}[args.dataset_command](args)
+
+
 def cmd_quickstart(args) -> int:
     from bevkit.quickstart import run_quickstart
     run_quickstart(Path(args.out), _config(args))
+    return 0
+
+
+def cmd_train_ppo(args) -> int:
+    from bevkit.train.ppo import train_command
+    summary = train_command(args.preset, args.seed, args.obs, args.out, args.steps, args.minutes)
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_eval_drive(args) -> int:
+    from bevkit.eval.drive import drive_command
+    result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
+                           video=args.video, video_episodes=args.video_episodes,
+                           limit=args.limit)
+    print(json.dumps(result, indent=2) if args.json else result["table"])
     return 0
 
 
@@ -114,6 +141,70 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     _add_config_args(p)
     p.set_defaults(func=cmd_sim_cameras)
+
+    train = sub.add_parser("train", help="train models").add_subparsers(dest="train_command",
+                                                                         required=True)
+    p = train.add_parser("ppo", help="train the privileged PPO (ROACH) agent; resumes from --out")
+    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--obs", default="privileged", help="observation pipeline (see docs/rl.md)")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, curve, agent/)")
+    p.add_argument("--steps", type=int, help="total environment steps (default: the preset's)")
+    p.add_argument("--minutes", type=float, help="wall-time budget (default: the preset's)")
+    p.set_defaults(func=cmd_train_ppo)
+
+    ev = sub.add_parser("eval", help="evaluate").add_subparsers(dest="eval_command",
+                                                                required=True)
+    p = ev.add_parser("drive", help="closed-loop DS/RC/IS of a frozen agent on a suite")
+    p.add_argument("--agent", required=True, help="a shipped agent name or an agent folder")
+    p.add_argument("--suite", default="endless-cpu", help="endless|routes[-cpu|-tiny]")
+    p.add_argument("--obs", help="observation pipeline (default: the agent's own)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--video", metavar="DIR", help="write MP4s of chosen episodes here")
+    p.add_argument("--video-episodes", default="0", help="episode indices for --video, or all")
+    p.add_argument("--limit", type=int, help="run only the first N episodes of the suite")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval_drive)
+
+    p = sub.add_parser("collect", help="record a dataset with the perturbed autopilot "
+                       "(resumes an existing --out with the same config)")
+    p.add_argument("--out", required=True, help="dataset folder, e.g. datasets/NAME")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--episodes", type=int, help="number of episodes")
+    g.add_argument("--hours", type=float, help="hours of driving (episodes = ceil(h*3600/seconds))")
+    p.add_argument("--towns", default="Town01-Town06", help="e.g. Town01-Town06 or Town01,Town03")
+    p.add_argument("--seconds", type=float, default=60.0, help="episode length (simulated s)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-share", type=float, default=0.1, help="validation share, by episode")
+    p.add_argument("--noise-lateral", type=float, default=0.2, help="share of episodes with "
+                   "lateral perturbations")
+    p.add_argument("--noise-longitudinal", type=float, default=0.2, help="share of episodes "
+                   "with longitudinal perturbations")
+    p.add_argument("--jpeg-quality", type=int, default=92, help="90-95")
+    p.add_argument("--shard-mb", type=float, default=256.0, help="close a shard at this size")
+    p.add_argument("--resume", action="store_true", help="require an existing dataset to resume")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_collect)
+
+    ds = sub.add_parser("dataset", help="inspect datasets").add_subparsers(
+        dest="dataset_command", required=True)
+    p = ds.add_parser("info", help="episodes, frames, hours per town and split, weather, noise")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_dataset)
+    p = ds.add_parser("validate", help="check schema, counts and hashes (exit 1 if invalid)")
+    p.add_argument("path")
+    p.add_argument("--deep", action="store_true", help="also decode every JPEG and BEV blob")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_dataset)
+    p = ds.add_parser("show", help="write a PNG of one frame: cameras and BEV layers")
+    p.add_argument("path")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--frame", type=int, default=0)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser("quickstart", help="the main job at a small default; writes a report")
     p.add_argument("--out", default="reports/quickstart")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
-MAX_STEER = 0.6            # rad at the front wheel
+MAX_STEER = 0.7            # rad at the front wheel
 MAX_STEER_RATE = 2.5       # rad/s
 THROTTLE_ACC = 4.0         # m/s^2 at full throttle from standstill
 BRAKE_DEC = 8.0            # m/s^2 at full brake

@@ -12,9 +12,31 @@ from bevkit.geometry import world_to_ego
 from bevkit.sim.ego import BRAKE_DEC, MAX_STEER, Control
 from bevkit.sim.town import GREEN
 
-LOOKAHEAD_MIN = 3.0
-LOOKAHEAD_GAIN = 0.5
-WHEELBASE = 2.3     # highway-env's model turns about the centre: heading rate = v sin(beta)/(L/2)
+LOOKAHEAD_MIN = 2.5
+LOOKAHEAD_GAIN = 0.35
+
+
+LAT_ACC = 2.0       # comfortable lateral acceleration in turns [m/s^2]
+STOP_MARGIN = 2.0   # bumper gap kept to whatever the ego stops for [m]
+
+
+def steering_for_curvature(kappa: float, length: float) -> float:
+    """Front-wheel angle giving path curvature kappa in highway-env's bicycle model, which turns
+    about the box centre: kappa = sin(beta) / (L/2), beta = atan(tan(delta) / 2)."""
+    beta = math.asin(float(np.clip(kappa * length / 2, -0.99, 0.99)))
+    return math.atan(2 * math.tan(beta))
+
+
+def route_curvature(points: np.ndarray) -> np.ndarray:
+    """Unsigned curvature at each interior point of a 1 m polyline (3-point, 2 m chords)."""
+    if len(points) < 5:
+        return np.zeros(max(len(points), 0))
+    d = np.diff(points, axis=0)
+    seg = np.maximum(np.linalg.norm(d, axis=1), 1e-6)
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    # heading change between segments k and k+2 over the arc between their midpoints
+    k = np.abs(h[2:] - h[:-2]) / (0.5 * seg[:-2] + seg[1:-1] + 0.5 * seg[2:])
+    return np.concatenate([[k[0]], k, [k[-1], k[-1]]])
 
 
 class RouteFollower:
@@ -23,13 +45,17 @@ class RouteFollower:
         self.stop_for_hazards = stop_for_hazards
 
     def hazard_distance(self, world) -> float:
-        """Free distance ahead along the route before something the ego must stop for."""
+        """Free distance ahead along the route (ego front to where it must stop)."""
         ego_xy, yaw = world.ego.position, world.ego.heading
+        half_ego = world.ego.LENGTH / 2
         route = world.route.points[world.progress: world.progress + 40]
         best = np.inf
         if len(route) < 2:
             return best
-        for xy, half in ((world.traffic.xy, 1.6), (world.peds.xy[world.peds.on_road], 1.8)):
+        tr, pd = world.traffic, world.peds
+        # the route index of the ego's own position (progress may lag it by a metre or two)
+        i0 = int(np.argmin(np.hypot(*(route[:8] - ego_xy).T)))
+        for xy, half, size in ((tr.xy, 1.7, tr.length / 2), (pd.xy[pd.on_road], 2.0, None)):
             if len(xy) == 0:
                 continue
             local = world_to_ego(xy, ego_xy, yaw)
@@ -39,20 +65,26 @@ class RouteFollower:
                 d = np.hypot(*(route - xy[k]).T)
                 i = int(np.argmin(d))
                 if d[i] < half:
-                    best = min(best, float(i) - 4.5)
-        # lights: the stop line of the lane the route is on, when not green
+                    back = size[k] if size is not None else 0.5
+                    along = max(float(i - i0), float(local[k, 0]))
+                    best = min(best, along - back - half_ego - STOP_MARGIN)
         town = world.town
         lanes = world.route.lanes[world.progress: world.progress + 40]
+        # lights: the stop line of the lane the route is on, when not green
         for i, lane in enumerate(lanes):
             li = town.light_of_lane[lane]
-            if li >= 0 and world.light_state[li] != GREEN:
-                end_xy, _ = town.lanes.position(np.array([lane]),
-                                                np.array([town.lanes.length[lane]]))
-                d = np.hypot(*(route - end_xy[0]).T)
-                j = int(np.argmin(d))
-                if d[j] < 3.0 and j > 0:
-                    best = min(best, float(j) - 2.5)
+            if li >= 0 and world.light_state[li] != GREEN and i + 1 < len(lanes) and (
+                    lanes[i + 1:] != lane).any():
+                j = i + int(np.argmax(lanes[i:] != lane))
+                best = min(best, float(j - i0) - half_ego - 0.5)
                 break
+        # junctions: wait at the mouth while an NPC holds a connector crossing ours
+        conn = np.flatnonzero(town.is_connector[lanes])
+        if conn.size and world.ego.lane_id != lanes[conn[0]]:
+            c = int(lanes[conn[0]])
+            conflicts = town.conflicts[c]
+            if conflicts.size and tr.held_lanes()[conflicts].any():
+                best = min(best, float(conn[0] - i0) - half_ego - 0.5)
         return best
 
     def __call__(self, world) -> Control:
@@ -66,16 +98,19 @@ class RouteFollower:
         k = int(np.argmax(dist >= look)) if (dist >= look).any() else len(route) - 1
         x, y = local[k]
         curvature = 2.0 * y / max(x * x + y * y, 1e-3)
-        delta = math.atan(WHEELBASE * curvature)
+        delta = steering_for_curvature(curvature, world.ego.LENGTH)
         steer = float(np.clip(-delta / MAX_STEER, -1, 1))
-        target = self.target_speed
+        # slow for the sharpest curve within braking reach
+        kappa = route_curvature(route[:30])
+        reach = np.arange(len(kappa), dtype=float)
+        v_curve = np.sqrt(LAT_ACC / np.maximum(kappa, 1e-3))
+        target = min(self.target_speed, float(np.min(np.sqrt(v_curve ** 2 + 2 * 2.0 * reach))))
         if self.stop_for_hazards:
             free = self.hazard_distance(world)
-            target = min(target, math.sqrt(max(0.0, 2 * 2.5 * max(0.0, free - 1.0))))
+            target = min(target, math.sqrt(max(0.0, 2 * 3.0 * max(0.0, free))))
         err = target - v
+        if target < 0.05:  # hold the car: no creeping towards what it stopped for
+            return Control(steer, 0.0, max(0.6, float(np.clip(v * 0.6, 0, 1))))
         if err >= 0:
             return Control(steer, float(np.clip(0.35 * err + 0.1, 0, 0.8)), 0.0)
-        brake = float(np.clip(-err * 2.0 / BRAKE_DEC * 2, 0, 1))
-        if target < 0.05:
-            brake = max(brake, 0.6)
-        return Control(steer, 0.0, brake)
+        return Control(steer, 0.0, float(np.clip(-err * 0.6, 0, 1)))

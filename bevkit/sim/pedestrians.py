@@ -12,6 +12,9 @@ import numpy as np
 from bevkit.sim.town import RED, Town
 
 SIDEWALK, CROSSWALK, JAYWALK = 0, 1, 2
+JAYWALK_CLEAR_M = 25.0    # walkers step off the kerb only with no vehicle this close
+CROSSWALK_CLEAR_M = 15.0
+YIELD_M = 3.0              # a walker on the road pauses for a vehicle this close in front
 SHIRTS = np.array([[40, 40, 180], [180, 60, 40], [50, 160, 50], [200, 200, 200], [30, 30, 30],
                    [40, 170, 220], [150, 60, 150], [90, 120, 160]], np.uint8)
 TROUSERS = np.array([[40, 40, 40], [120, 70, 30], [90, 90, 90], [30, 40, 80]], np.uint8)
@@ -58,28 +61,41 @@ class Pedestrians:
     def on_road(self) -> np.ndarray:
         return self.town.walk_edge_kind[self.edge] != SIDEWALK
 
-    def step(self, dt: float, light_state: np.ndarray):
-        self.pos = self.pos + self.dir * self.speed * dt
+    def step(self, dt: float, light_state: np.ndarray, vehicle_xy: np.ndarray | None = None):
+        speed = self.speed
+        if vehicle_xy is not None and len(vehicle_xy):
+            road = np.flatnonzero(self.on_road & (self.speed > 0))
+            if road.size:  # walkers on the road do not walk into a car in front of them
+                d = vehicle_xy[None, :, :] - self.xy[road, None, :]
+                head = np.stack([np.cos(self.yaw[road]), np.sin(self.yaw[road])], -1)
+                ahead = (d * head[:, None, :]).sum(-1)
+                near = (np.hypot(d[..., 0], d[..., 1]) < YIELD_M) & (ahead > 0)
+                speed = speed.copy()
+                speed[road[near.any(1)]] = 0.0
+        self.pos = self.pos + self.dir * speed * dt
         done = np.flatnonzero((self.pos < 0) | (self.pos > self.edge_len[self.edge]))
         for k in done:
             e = self.edge[k]
             node = self.town.walk_edges[e][1 if self.dir[k] > 0 else 0]
-            self._arrive(k, e, node, light_state)
+            self._arrive(k, e, node, light_state, vehicle_xy)
         waiting = self.speed == 0
-        for k in np.flatnonzero(waiting):  # waiting at a crosswalk for the walk signal
+        for k in np.flatnonzero(waiting):  # at a crosswalk: the walk signal, then a look
             e = self.edge[k]
-            if light_state[self.town.walk_edge_light[e]] == RED:
+            if light_state[self.town.walk_edge_light[e]] == RED and self._clear(
+                    self.xy[k], vehicle_xy, CROSSWALK_CLEAR_M):
                 self.speed[k] = self.speed_pref[k]
         self.update_pose()
 
-    def _arrive(self, k, e_from, node, light_state):
+    def _arrive(self, k, e_from, node, light_state, vehicle_xy=None):
         town = self.town
+        # jaywalkers still look first: no vehicle within JAYWALK_CLEAR_M
+        clear = self._clear(town.walk_nodes[node], vehicle_xy, JAYWALK_CLEAR_M)
         options = [(e, d) for e, d in self.incident[node] if e != e_from]
         weights = []
         for e, _ in options:
             kind = town.walk_edge_kind[e]
             weights.append(1.0 if kind == SIDEWALK else 0.6 if kind == CROSSWALK else
-                           (3.0 if self.jaywalker[k] else 0.0))
+                           (3.0 if self.jaywalker[k] and clear else 0.0))
         weights = np.asarray(weights)
         if not options or weights.sum() == 0:
             options, weights = [(e_from, -self.dir[k])], np.ones(1)
@@ -87,5 +103,12 @@ class Pedestrians:
         self.edge[k], self.dir[k] = e, d
         self.pos[k] = 0.0 if d > 0 else self.edge_len[e]
         gate = town.walk_edge_light[e]
-        self.speed[k] = 0.0 if (town.walk_edge_kind[e] == CROSSWALK and gate >= 0
-                                and light_state[gate] != RED) else self.speed_pref[k]
+        wait = town.walk_edge_kind[e] == CROSSWALK and gate >= 0 and (
+            light_state[gate] != RED or not self._clear(town.walk_nodes[node], vehicle_xy,
+                                                         CROSSWALK_CLEAR_M))
+        self.speed[k] = 0.0 if wait else self.speed_pref[k]
+
+    @staticmethod
+    def _clear(xy, vehicle_xy, radius) -> bool:
+        return vehicle_xy is None or len(vehicle_xy) == 0 or bool(
+            np.min(np.hypot(*(vehicle_xy - xy).T)) > radius)

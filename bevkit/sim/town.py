@@ -27,7 +27,7 @@ LANE_WIDTH = 3.5
 SIDEWALK_WIDTH = 2.5
 CROSSWALK_WIDTH = 3.0
 SAMPLE_DS = 0.5          # lane sampling step of the fast path [m]
-STOP_SETBACK = 2.0       # stop line before the mouth of a junction [m]
+STOP_SETBACK = 3.0       # stop line before the mouth of a junction [m]
 INDEX_CELL = 8.0         # spatial-index cell [m]
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -318,6 +318,25 @@ def _resample(points: np.ndarray, step: float) -> np.ndarray:
     n = max(2, int(s[-1] / step) + 1)
     t = np.linspace(0, s[-1], n)
     return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], -1)
+
+
+def _extend(points: np.ndarray, at_start: float, at_end: float) -> np.ndarray:
+    """A polyline lengthened (positive) or shortened (negative) at each end, in metres."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    lo, hi = -at_start, s[-1] + at_end
+    inner = points[(s > lo) & (s < hi)]
+
+    def at(x):
+        if x <= 0:
+            d = (points[1] - points[0]) / seg[0]
+            return points[0] + d * x
+        if x >= s[-1]:
+            d = (points[-1] - points[-2]) / seg[-1]
+            return points[-1] + d * (x - s[-1])
+        return np.array([np.interp(x, s, points[:, 0]), np.interp(x, s, points[:, 1])])
+
+    return np.concatenate([[at(lo)], inner, [at(hi)]])
 
 
 def _polyline_min_dist(a: np.ndarray, b: np.ndarray) -> float:
@@ -617,8 +636,9 @@ class _Builder:
             if L.light_style == "near":
                 pole = b + right * 1.8 - fwd * 0.5
             else:  # far side: across the junction, beyond the far crosswalk, right of the lane
+                # beside the widest road of the junction, at the sidewalk's back edge
                 pole = centre + fwd * (self.box[n] + CROSSWALK_WIDTH + 1.5) + right * (
-                    len(ids) * LANE_WIDTH + 1.8)
+                    self.box[n] - 1.0 + SIDEWALK_WIDTH - 0.4)
             li = len(self.lights)
             self.lights.append(Light(jid, group, list(ids), np.stack([a, b]), h, pole,
                                      float(wrap_angle(h + math.pi))))
@@ -630,8 +650,9 @@ class _Builder:
             ri = self.road_dirs[dr][0]
             hw = L.roads[ri].lanes * LANE_WIDTH
             out_dir = -fwd
-            c0 = centre + out_dir * self.box[n]
-            c1 = centre + out_dir * (self.box[n] + CROSSWALK_WIDTH)
+            mid = self._walk_s(n)
+            c0 = centre + out_dir * (mid - CROSSWALK_WIDTH / 2)
+            c1 = centre + out_dir * (mid + CROSSWALK_WIDTH / 2)
             side = np.array([-out_dir[1], out_dir[0]]) * hw
             self.crosswalks.append(np.stack([c0 - side, c0 + side, c1 + side, c1 - side]))
             self.crosswalk_light.append(li)
@@ -743,11 +764,8 @@ class _Builder:
         for ri, r in enumerate(L.roads):
             hw = r.lanes * LANE_WIDTH
             cl = _resample(self._road_centreline(ri, r.a, r.b), SAMPLE_DS)
-            d_a = (cl[1] - cl[0]) / np.linalg.norm(cl[1] - cl[0])
-            d_b = (cl[-1] - cl[-2]) / np.linalg.norm(cl[-1] - cl[-2])
-            start = cl[0] - d_a * (self.clear[r.a] - self._walk_s(r.a))
-            end = cl[-1] + d_b * (self.clear[r.b] - self._walk_s(r.b))
-            path = np.concatenate([[start], cl, [end]])
+            path = _extend(cl, self.clear[r.a] - self._walk_s(r.a),
+                           self.clear[r.b] - self._walk_s(r.b))
             long_block = np.linalg.norm(path[-1] - path[0]) > 60
             mids = []
             for side in (1, -1):
@@ -786,7 +804,17 @@ class _Builder:
                 out_left2 = 1 if r2.a == n else -1
                 nxt_right = ends[(n, ri2, -out_left2)]
                 p0, p1 = nodes[left_end], nodes[nxt_right]
-                arc = self._corner_arc(centre, p0, p1)
+                turn = self._right_turn(n, ri, ri2)
+                if turn is not None:
+                    # the corner follows the curb of the turn that sweeps it (from road ri's
+                    # curb lane into road ri2's: its right side faces this corner)
+                    ln = self.lanes[turn]
+                    s = np.linspace(0.0, ln.length, max(4, int(ln.length)))
+                    curb = np.array([ln.position(x, -(LANE_WIDTH / 2 + 0.25 + SIDEWALK_WIDTH / 2))
+                                     for x in s])
+                    arc = np.concatenate([[p0], curb, [p1]])
+                else:
+                    arc = self._corner_arc(centre, p0, p1)
                 add_edge(left_end, nxt_right, 0, line=arc,
                          poly=_strip(arc, SIDEWALK_WIDTH / 2, SIDEWALK_WIDTH / 2))
                 if self.kind[n] == "signal":
@@ -800,10 +828,24 @@ class _Builder:
         self.walk_edge_lines = lines
         self.sidewalk_polys = polys
 
+    def _right_turn(self, n, road_in: int, road_out: int):
+        """The connector turning right from road_in's curb lane into road_out's at node n."""
+        src = [ids[-1] for ri, a, b, ids in self.road_dirs if ri == road_in and b == n]
+        dst = [ids[-1] for ri, a, b, ids in self.road_dirs if ri == road_out and a == n]
+        if not src or not dst:
+            return None
+        for i, m in enumerate(self.lane_meta):
+            if m.get("src") == src[0] and m.get("dst") == dst[0]:
+                return i
+        return None
+
     def _walk_s(self, n) -> float:
-        """Distance from the node centre at which sidewalks meet the crosswalk centre line."""
-        if self.kind[n] == "signal":
-            return self.box[n] + CROSSWALK_WIDTH / 2
+        """Distance from the node centre at which sidewalks meet the crosswalk centre line:
+        the crosswalk lies just past the stop line, before turning traffic sweeps the corner."""
+        if self.kind[n] in ("signal", "yield"):
+            return self.clear[n] + STOP_SETBACK - 0.5 - CROSSWALK_WIDTH / 2
+        if self.kind[n] == "bend":
+            return self.clear[n]
         return self.box[n] + 1.0
 
     @staticmethod

@@ -255,6 +255,10 @@ class Traffic:
         self.update_pose()
         self._count_collisions()
 
+    def held_lanes(self) -> np.ndarray:
+        """How many NPCs hold each lane (on it, granted into it, or circulating towards it)."""
+        return self._holders(-1, -1)
+
     def _holders(self, ego_lane, ego_next):
         """Lanes currently held: occupied connectors/ring lanes, granted connectors."""
         town, T = self.town, self.town.lanes

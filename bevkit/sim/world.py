@@ -22,7 +22,7 @@ from bevkit.sim.sensors import Sensors, targets_in_ego
 from bevkit.sim.state import Snapshot
 from bevkit.sim.traffic import Obstacles, Traffic
 from bevkit.render.weather import preset, sample_weather
-from bevkit.sim.town import RED
+from bevkit.sim.town import GREEN, RED
 
 ROUTE_AHEAD_M = 80
 ENDLESS_START_M = 1000.0
@@ -120,9 +120,10 @@ class World:
         self.t = round(self.t + self.dt, 6)
         self.light_state = self.lights.state(self.t)
         self.weather = self.weather.drift(self.weather_rng, self.dt)
-        self.peds.step(self.dt, self.light_state)
-        self.traffic.step(self.dt, self.light_state, self._obstacles(),
-                          ego_lane=self.ego.lane_id if self._ego_in_junction() else -1)
+        self.peds.step(self.dt, self.light_state,
+                       np.vstack([self.traffic.xy.reshape(-1, 2), self.ego.position[None]]))
+        ego_lane, ego_next = self._ego_junction_lanes()
+        self.traffic.step(self.dt, self.light_state, self._obstacles(), ego_lane, ego_next)
         self._advance_route()
         d_route = self.distance_to_route()
         events = self.monitor.check(
@@ -134,9 +135,21 @@ class World:
                                          self.dt)
         return events
 
-    def _ego_in_junction(self) -> bool:
+    def _ego_junction_lanes(self) -> tuple[int, int]:
+        """The connector the ego is on, and the one it is about to enter along its route
+        (within 15 m): NPCs treat both as held, so they yield to the ego there."""
+        town = self.town
         lane = self.ego.lane_id
-        return lane >= 0 and bool(self.town.is_connector[lane])
+        on = lane if lane >= 0 and town.is_connector[lane] else -1
+        ahead = self.route.lanes[self.progress: self.progress + 15]
+        conn = ahead[town.is_connector[ahead]]
+        nxt = int(conn[0]) if len(conn) and conn[0] != on else -1
+        if nxt >= 0:  # only while its light lets it go: a car waiting at red holds nothing
+            approach = town.predecessors[nxt][0]
+            li = town.light_of_lane[approach]
+            if li >= 0 and self.light_state[li] != GREEN:
+                nxt = -1
+        return on, nxt
 
     def _obstacles(self) -> Obstacles:
         """The ego and pedestrians on the road, as lane obstacles for NPCs."""

@@ -1,0 +1,382 @@
+"""The privileged driving environment of the ROACH agent (SPEC 12), registered as
+``bevkit/Roach-v0``.
+
+Observation: ``{"bev": Box(0, 255, (C, H, W), uint8), "measurements": Box((M,), float32)}`` --
+the ROACH 15-channel stack (SPEC 7) passed through an observation pipeline
+(`bevkit.env.pipelines`), stored as uint8 (x255; every stack value, 120/255, 80/255, 170/255,
+is exact in uint8); measurements throttle, steer, brake, gear/5, vx, vy (ego frame, m/s) of the
+control applied in the step before.
+
+Action: ``Box(-1, 1, (2,))`` = (acceleration, steer). acceleration >= 0 is throttle, < 0 is
+brake (|a|); steer follows CARLA (+1 = right).
+
+Reward (all weights 1; `reward_terms`): r_speed = 1 - |v - v_des| / 6 with
+v_des = min(6, v_vehicle, v_pedestrian, v_light), each hazard term 6 * clip(d - d0, 0, 5) / 5,
+d0 = 8 m (vehicle ahead), 6 m (pedestrian on the road ahead), 5 m (red or yellow light's stop
+line ahead); r_position = -lateral / 2; r_rotation = -|heading error|; r_action = -0.1 when the
+steer changes by more than 0.01; r_terminal = -1 at any termination, minus the ego speed for
+collisions and red-light runs.
+
+Termination (training): any collision, a red-light run, lateral offset above 3.5 m and growing,
+blocked (below 0.1 m/s for `sim.blocked_time_s`, 90 s, for any reason), a pedestrian box of the
+BEV overlapping the ego's footprint. No time limit. ``info["reason"]`` names the termination.
+
+Evaluation mode (``training=False``, used by `bevkit.eval.drive`): collisions and red lights are
+counted, not terminal; route deviation and the simulator's blocked event (which excuses waiting)
+end the episode; ``max_steps`` truncates it; in route mode reaching the goal ends it.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from bevkit import BevkitError
+from bevkit.config import Config, get_config
+from bevkit.env.pipelines import Pipeline
+from bevkit.geometry import BevGrid, wrap_angle
+from bevkit.render.bev import BevRenderer, LayerHistory, colourise
+from bevkit.sim.ego import Control
+from bevkit.sim.layouts import TOWNS
+from bevkit.sim.town import GREEN
+from bevkit.sim.world import World
+
+ENV_ID = "bevkit/Roach-v0"
+
+V_MAX_DES = 6.0
+D0_VEHICLE, D0_PEDESTRIAN, D0_LIGHT = 8.0, 6.0, 5.0
+HAZARD_RAMP_M = 5.0
+LOOKAHEAD_M = 30          # route points (1 m) searched for hazards
+VEHICLE_CORRIDOR_M = 2.0  # an obstacle is "on the route" when its centre is this close to it
+PED_CORRIDOR_M = 2.5
+LATERAL_LIMIT_M = 3.5
+STEER_CHANGE = 0.01
+
+# termination reasons (codes are used by the PPO exploration loss)
+REASONS = ("", "collision", "red_light", "off_route", "blocked", "pedestrian_bev",
+           "route_deviation", "goal", "timeout")
+REASON_CODE = {r: i for i, r in enumerate(REASONS)}
+
+MEAS_LOW = np.array([0, -1, 0, 0, -1, -10], np.float32)
+MEAS_HIGH = np.array([1, 1, 1, 1, 30, 10], np.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def _renderer(town: str, size_px: int, px_per_m: float, light_range_m: float) -> BevRenderer:
+    from bevkit.sim.layouts import get_town
+    return BevRenderer(get_town(town), BevGrid(size_px, px_per_m), light_range_m)
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry of the ego relative to its route, hazards, reward
+
+
+def route_frame(world) -> tuple[float, float, float]:
+    """(arc position along the dense route in metres, signed lateral offset (left +) in metres,
+    heading error in radians) of the ego, by projection onto the route segments near
+    `world.progress`."""
+    pts = world.route.points
+    lo, hi = max(0, world.progress - 5), min(len(pts), world.progress + 40)
+    win = pts[lo:hi]
+    p = world.ego.position
+    k = int(np.argmin(((win - p) ** 2).sum(-1)))
+    best = None
+    for a in (k - 1, k):
+        if a < 0 or a + 1 >= len(win):
+            continue
+        seg = win[a + 1] - win[a]
+        L2 = float(seg @ seg)
+        if L2 < 1e-9:
+            continue
+        t = float(np.clip((p - win[a]) @ seg / L2, 0.0, 1.0))
+        q = win[a] + t * seg
+        d = float(np.hypot(*(p - q)))
+        if best is None or d < best[0] - 1e-9:
+            cross = seg[0] * (p[1] - win[a][1]) - seg[1] * (p[0] - win[a][0])
+            best = (d, lo + a + t * math.sqrt(L2), math.copysign(d, cross),
+                    math.atan2(seg[1], seg[0]))
+    if best is None:  # a one-point window (end of a finished route)
+        d = float(np.hypot(*(p - win[k])))
+        return float(lo + k), d, 0.0
+    _, s, lat, h = best
+    return float(s), float(lat), float(wrap_angle(world.ego.heading - h))
+
+
+def _obstacle_distance(world, s_ego: float, xy: np.ndarray, corridor: float) -> float:
+    """Distance along the route from the ego to the nearest obstacle centre lying within
+    `corridor` metres of the route ahead (inf when none)."""
+    if len(xy) == 0:
+        return math.inf
+    pts = world.route.points
+    i0 = int(math.floor(s_ego))
+    ahead = pts[i0: i0 + LOOKAHEAD_M + 1]
+    if len(ahead) < 2:
+        return math.inf
+    d_ego = ((xy - world.ego.position) ** 2).sum(-1)
+    near = xy[d_ego < (LOOKAHEAD_M + corridor + 2) ** 2]
+    if len(near) == 0:
+        return math.inf
+    d2 = ((near[:, None, :] - ahead[None, :, :]) ** 2).sum(-1)   # (n, K)
+    j = d2.argmin(1)
+    ok = d2[np.arange(len(near)), j] < corridor ** 2
+    if not ok.any():
+        return math.inf
+    along = (i0 + j[ok]) - s_ego
+    along = along[along > 0]
+    return float(along.min()) if along.size else math.inf
+
+
+def light_distance(world, s_ego: float) -> float:
+    """Distance along the route to the stop line of the first signalised approach ahead, when
+    its light is red or yellow (inf otherwise)."""
+    town = world.town
+    i0 = int(math.floor(s_ego))
+    lanes = world.route.lanes[i0: i0 + LOOKAHEAD_M + 1]
+    if len(lanes) == 0:
+        return math.inf
+    li = town.light_of_lane[lanes]
+    has = np.flatnonzero(li >= 0)
+    if has.size == 0:
+        return math.inf
+    light = int(li[has[0]])
+    if world.light_state[light] == GREEN:
+        return math.inf
+    mid = np.asarray(town.lights[light].stop_line, float).mean(0)
+    pts = world.route.points[i0: i0 + LOOKAHEAD_M + 6]
+    d2 = ((pts - mid) ** 2).sum(-1)
+    j = int(d2.argmin())
+    if d2[j] > 9.0:
+        return math.inf
+    d = i0 + j - s_ego
+    return float(d) if d > 0 else math.inf
+
+
+def hazard_distances(world, s_ego: float | None = None) -> dict:
+    if s_ego is None:
+        s_ego = route_frame(world)[0]
+    peds = world.peds
+    on_road = peds.xy[np.asarray(peds.on_road, bool)] if len(peds.xy) else peds.xy
+    return {"vehicle": _obstacle_distance(world, s_ego, world.traffic.xy, VEHICLE_CORRIDOR_M),
+            "pedestrian": _obstacle_distance(world, s_ego, on_road, PED_CORRIDOR_M),
+            "light": light_distance(world, s_ego)}
+
+
+def hazard_speed(d: float, d0: float) -> float:
+    """6 * clip(d - d0, 0, 5) / 5."""
+    if not math.isfinite(d):
+        return V_MAX_DES
+    return V_MAX_DES * float(np.clip(d - d0, 0.0, HAZARD_RAMP_M)) / HAZARD_RAMP_M
+
+
+def desired_speed(hazards: dict) -> float:
+    return min(V_MAX_DES, hazard_speed(hazards["vehicle"], D0_VEHICLE),
+               hazard_speed(hazards["pedestrian"], D0_PEDESTRIAN),
+               hazard_speed(hazards["light"], D0_LIGHT))
+
+
+def reward_terms(world, steer: float, prev_steer: float, reason: str = "",
+                 frame: tuple | None = None) -> dict:
+    """Every reward term of SPEC 12 for the world's current state (after a step)."""
+    s, lat, herr = frame if frame is not None else route_frame(world)
+    hz = hazard_distances(world, s)
+    v_des = desired_speed(hz)
+    v = float(world.ego.speed)
+    terms = {"r_speed": 1.0 - abs(v - v_des) / V_MAX_DES,
+             "r_position": -abs(lat) / 2.0,
+             "r_rotation": -abs(herr),
+             "r_action": -0.1 if abs(steer - prev_steer) > STEER_CHANGE else 0.0,
+             "r_terminal": 0.0}
+    if reason:
+        terms["r_terminal"] = -1.0 - (v if reason in ("collision", "red_light") else 0.0)
+    terms["v_des"] = v_des
+    return terms
+
+
+def action_to_control(action) -> Control:
+    acc, steer = float(action[0]), float(action[1])
+    acc, steer = float(np.clip(acc, -1, 1)), float(np.clip(steer, -1, 1))
+    return Control(steer, acc if acc >= 0 else 0.0, -acc if acc < 0 else 0.0)
+
+
+def measurements(world) -> np.ndarray:
+    ego = world.ego
+    c = ego.control
+    beta = math.atan(0.5 * math.tan(ego.steering_angle))
+    v = float(ego.speed)
+    m = np.array([c.throttle, c.steer, c.brake, ego.gear / 5.0, v * math.cos(beta),
+                  v * math.sin(beta)], np.float32)
+    return np.clip(m, MEAS_LOW, MEAS_HIGH)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class RoachEnv(gym.Env):
+    """ROACH's training environment on bevkit's simulator (see the module docstring).
+
+    Per reset: a town (uniform over `towns`), a world seed, densities (the town's training
+    range when `training`, else its evaluation value, unless `vehicles`/`pedestrians` are set)
+    and a weather, all drawn from the env's seeded generator. ``reset(options=...)`` may fix any
+    of ``town, seed, vehicles, pedestrians, weather, route_mode, max_steps, route_length_m``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, preset: str = "cpu", obs: str = "privileged", towns=None,
+                 training: bool = True, route_mode: str = "endless", max_steps: int | None = None,
+                 overrides: list[str] | None = None, cfg: Config | None = None,
+                 render_mode: str | None = None):
+        self.cfg = cfg or get_config(preset, overrides)
+        self.preset = self.cfg.preset
+        self.pipeline = Pipeline(obs)
+        self.pipeline.check_available()
+        self.towns = list(towns) if towns else list(TOWNS)
+        for t in self.towns:
+            if t not in TOWNS:
+                raise BevkitError(f"unknown town '{t}'; choose from {', '.join(TOWNS)}")
+        self.training = training
+        self.route_mode = route_mode
+        self.max_steps = max_steps
+        self.render_mode = render_mode
+        self.grid = BevGrid(self.cfg.bev.size_px, self.cfg.bev.px_per_m)
+        n = self.grid.size_px
+        self.observation_space = spaces.Dict({
+            "bev": spaces.Box(0, 255, (self.pipeline.n_channels, n, n), np.uint8),
+            "measurements": spaces.Box(
+                np.concatenate([MEAS_LOW, np.zeros(self.pipeline.n_measurements - 6)]).astype(
+                    np.float32),
+                np.concatenate([MEAS_HIGH, np.ones(self.pipeline.n_measurements - 6)]).astype(
+                    np.float32), dtype=np.float32)})
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        xy = self.grid.cell_centres_ego()
+        from bevkit.sim.ego import EGO_LENGTH, EGO_WIDTH
+        self._ego_mask = (np.abs(xy[..., 0]) <= EGO_LENGTH / 2) & (np.abs(xy[..., 1]) <=
+                                                                     EGO_WIDTH / 2)
+        self.history = LayerHistory()
+        self.world = None
+        self._layers = None
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        o = dict(options or {})
+        rng = self.np_random
+        town = o.get("town") or self.towns[int(rng.integers(len(self.towns)))]
+        wseed = int(o["seed"]) if "seed" in o else int(rng.integers(2 ** 31 - 1))
+        cfg = self.cfg
+        extra = []
+        if "vehicles" in o:
+            extra.append(f"sim.vehicles={int(o['vehicles'])}")
+        if "pedestrians" in o:
+            extra.append(f"sim.pedestrians={int(o['pedestrians'])}")
+        if "route_length_m" in o:
+            lo, hi = o["route_length_m"]
+            extra.append(f"sim.route_length_m={lo},{hi}")
+        if extra:
+            from bevkit.config import apply_override, from_dict
+            cfg = from_dict(self.cfg.to_dict())
+            for e in extra:
+                apply_override(cfg, e)
+        self.episode_max_steps = o.get("max_steps", self.max_steps)
+        self.world = World(town, cfg, seed=wseed, training=self.training,
+                           route_mode=o.get("route_mode", self.route_mode),
+                           weather=o.get("weather"))
+        self.renderer = _renderer(town, self.grid.size_px, self.grid.px_per_m,
+                                  cfg.sim.light_range_m)
+        self.steps = 0
+        self.still_steps = 0
+        self.prev_steer = 0.0
+        self.prev_abs_lat = abs(route_frame(self.world)[1])
+        self.history.reset()
+        obs = self._observe()
+        return obs, self._info([], "", {})
+
+    def step(self, action):
+        w = self.world
+        control = action_to_control(action)
+        events = w.step(control)
+        self.steps += 1
+        frame = route_frame(w)
+        obs = self._observe()
+        reason = self._termination(events, frame)
+        terms = reward_terms(w, control.steer, self.prev_steer, reason, frame)
+        self.prev_steer = control.steer
+        self.prev_abs_lat = abs(frame[1])
+        reward = (terms["r_speed"] + terms["r_position"] + terms["r_rotation"]
+                  + terms["r_action"] + terms["r_terminal"])
+        terminated = bool(reason) and reason != "timeout"
+        truncated = reason == "timeout"
+        return obs, float(reward), terminated, truncated, self._info(events, reason, terms)
+
+    def render(self):
+        if self._layers is None:
+            return None
+        ego = self.world.ego
+        return colourise(self._layers, self.grid, (ego.LENGTH, ego.WIDTH))[..., ::-1].copy()
+
+    # -- internals -----------------------------------------------------------------------------
+    def _observe(self) -> dict:
+        snap = self.world.snapshot()
+        self._snap = snap
+        layers = self.renderer.layers(snap)
+        self._layers = layers
+        self.history.push(layers)
+        stack = self.history.stack()
+        bev, meas = self.pipeline(stack, measurements(self.world), self)
+        return {"bev": (bev * 255.0 + 0.5).astype(np.uint8), "measurements": meas}
+
+    def _termination(self, events, frame) -> str:
+        w = self.world
+        types = {e["type"] for e in events}
+        if self.training:
+            if types & {"collision_vehicle", "collision_pedestrian", "collision_static"}:
+                return "collision"
+            if "red_light" in types:
+                return "red_light"
+            lat = abs(frame[1])
+            if lat > LATERAL_LIMIT_M and lat > self.prev_abs_lat:
+                return "off_route"
+            self.still_steps = self.still_steps + 1 if w.ego.speed < 0.1 else 0
+            if self.still_steps * w.dt >= w.cfg.sim.blocked_time_s - 1e-9:
+                return "blocked"
+            if (self._layers[5] & self._ego_mask).any():
+                return "pedestrian_bev"
+            if "route_deviation" in types:
+                return "route_deviation"
+        else:
+            if "route_deviation" in types:
+                return "route_deviation"
+            if "blocked" in types:
+                return "blocked"
+            if w.route_mode == "route" and w.progress >= len(w.route.points) - 3:
+                return "goal"
+        if self.episode_max_steps is not None and self.steps >= self.episode_max_steps:
+            return "timeout"
+        return ""
+
+    def _info(self, events, reason, terms) -> dict:
+        w = self.world
+        info = {"town": w.town.name, "reason": REASON_CODE[reason],
+                "route_completed_m": float(w.progress), "driven_m": float(w.monitor.driven_m),
+                "outside_m": float(w.monitor.outside_m), "speed": float(w.ego.speed)}
+        if events:
+            info["events"] = events
+        if terms:
+            info.update({k: float(v) for k, v in terms.items()})
+        return info
+
+
+def register() -> None:
+    if ENV_ID not in gym.registry:
+        gym.register(ENV_ID, entry_point="bevkit.env.roach_env:RoachEnv")
+
+
+def make_env(**kwargs):
+    """A factory for gymnasium's vector envs: ``SyncVectorEnv([make_env(preset='tiny')] * 2)``."""
+    def thunk():
+        return RoachEnv(**kwargs)
+    return thunk

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: suites, scoring (DS, RC, IS) and the drive harness."""

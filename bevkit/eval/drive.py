@@ -1,0 +1,220 @@
+"""Closed-loop evaluation of a frozen agent on a fixed, versioned suite (SPEC 13).
+
+`bevkit eval drive --agent NAME_OR_PATH --suite SUITE [--obs PIPELINE] [--workers W]
+[--video DIR] --json`
+
+Suites (`SUITES`, version `SUITE_VERSION`; `suite_episodes(name)` lists them): each episode is
+(town, world seed, vehicles, pedestrians, weather, duration or route length). Traffic is the
+town's evaluation density (ROACH-style: fixed per town, more traffic in the busier towns) and
+the weather is fixed per town (`TOWN_WEATHER`; it does not change the BEV, only cameras).
+
+- ``endless``: 6 towns x 4 seeds, endless routes, 1200 s each (the thesis' setting).
+  RC = metres completed / (duration x `NOMINAL_SPEED_MPS` = 4 m/s), so RC can exceed 1.
+- ``endless-cpu``: 6 towns x 2 seeds, 180 s; ``endless-tiny``: 2 episodes, 20 s.
+- ``routes``: 6 towns x 4 seeds, leaderboard-style start to goal, 500-1500 m, time limit
+  length / 2 m/s + 60 s; RC = completed / route length (<= 1).
+- ``routes-cpu``: 6 towns x 2 seeds, 200-400 m; ``routes-tiny``: 2 episodes, 60-100 m.
+
+An episode ends at its duration (endless) or goal / time limit (routes), or early on route
+deviation (30 m) or blocked (the simulator's rule, 90 s, waiting excused), with no extra
+penalty; collisions and red lights are counted and penalised, not terminal. Scores:
+`bevkit.eval.scoring`. The agent acts with its Beta mode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bevkit import BevkitError
+from bevkit.eval.scoring import NOMINAL_SPEED_MPS, score_episode, summarise
+from bevkit.sim.layouts import TOWNS
+
+SUITE_VERSION = 1
+TOWN_WEATHER = {"Town01": "noon", "Town02": "cloudy", "Town03": "sunset", "Town04": "wet",
+                "Town05": "rain", "Town06": "clear"}
+ROUTE_SPEED_MPS = 2.0
+ROUTE_SLACK_S = 60.0
+
+_SIZES = {  # name: (towns, seeds per town, endless duration s, route length range m)
+    "": (TOWNS, 4, 1200.0, (500.0, 1500.0)),
+    "-cpu": (TOWNS, 2, 180.0, (200.0, 400.0)),
+    "-tiny": (("Town01", "Town02"), 1, 20.0, (60.0, 100.0)),
+}
+SUITES = tuple(f"{k}{s}" for k in ("endless", "routes") for s in _SIZES)
+
+
+def _density(town: str) -> tuple[int, int]:
+    from bevkit.sim.layouts import LAYOUTS
+    lay = LAYOUTS[town]()
+    return int(lay.vehicles[2]), int(lay.pedestrians[2])
+
+
+def suite_episodes(name: str) -> list[dict]:
+    """The fixed episode list of a suite."""
+    kind, _, size = name.partition("-")
+    size = f"-{size}" if size else ""
+    if kind not in ("endless", "routes") or size not in _SIZES:
+        raise BevkitError(f"unknown suite '{name}'; choose one of {', '.join(SUITES)}")
+    towns, seeds, duration, lengths = _SIZES[size]
+    eps = []
+    for ti, town in enumerate(towns):
+        nv, npd = _density(town)
+        if size == "-tiny":
+            nv, npd = min(nv, 10), min(npd, 10)
+        for k in range(seeds):
+            seed = 1000 * (ti + 1) + k + (0 if kind == "endless" else 500)
+            ep = {"index": len(eps), "town": town, "seed": seed, "vehicles": nv,
+                  "pedestrians": npd, "weather": TOWN_WEATHER[town], "route_mode":
+                  "endless" if kind == "endless" else "route"}
+            if kind == "endless":
+                ep["duration_s"] = duration
+            else:
+                ep["route_length_m"] = list(lengths)
+            eps.append(ep)
+    return eps
+
+
+def suite_hash(name: str) -> str:
+    text = json.dumps({"version": SUITE_VERSION, "episodes": suite_episodes(name)},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None) -> dict:
+    """Run one suite episode with a frozen agent; returns its scores."""
+    import torch
+    from bevkit.agents import load_agent
+    from bevkit.env.roach_env import REASONS, RoachEnv
+    torch.set_num_threads(1)
+    agent = load_agent(agent_ref, obs)
+    env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
+                   towns=[episode["town"]], training=False, route_mode=episode["route_mode"])
+    dt = env.cfg.sim.dt
+    options = {k: episode[k] for k in ("town", "seed", "vehicles", "pedestrians", "weather",
+                                       "route_mode")}
+    if episode["route_mode"] == "endless":
+        options["max_steps"] = int(round(episode["duration_s"] / dt))
+    else:
+        options["route_length_m"] = tuple(episode["route_length_m"])
+        options["max_steps"] = 10 ** 9  # set below from the planned length
+    o, info = env.reset(seed=episode["seed"], options=options)
+    if episode["route_mode"] == "route":
+        length = float(len(env.world.route.points))
+        env.episode_max_steps = int(round((length / ROUTE_SPEED_MPS + ROUTE_SLACK_S) / dt))
+    writer = composer = None
+    if video:
+        from bevkit.render.video import VideoComposer, VideoWriter
+        composer = VideoComposer(env.world.town, env.grid, renderer=env.renderer)
+        writer = VideoWriter(video, fps=round(1 / dt))
+    events, done, policy_s, steps = [], False, 0.0, 0
+    t0 = time.perf_counter()
+    try:
+        while not done:
+            t1 = time.perf_counter()
+            a = agent.act(o)
+            policy_s += time.perf_counter() - t1
+            o, r, term, trunc, info = env.step(a)
+            steps += 1
+            events += info.get("events", [])
+            done = term or trunc
+            if writer is not None:
+                writer.write(composer.frame(env._snap, env._layers, text=[
+                    f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
+                    f"done {info['route_completed_m']:.0f} m"], town_name=episode["town"]))
+    finally:
+        if writer is not None:
+            writer.close()
+    w = env.world
+    if episode["route_mode"] == "endless":
+        nominal = episode["duration_s"] * NOMINAL_SPEED_MPS
+        completed = info["route_completed_m"]
+    else:
+        nominal = float(len(w.route.points) - 1)
+        completed = min(info["route_completed_m"], nominal)
+    res = score_episode(events, completed, nominal, info["driven_m"], info["outside_m"])
+    res.update({k: episode[k] for k in episode})
+    res.update({"end": REASONS[info["reason"]] or "timeout", "steps": steps,
+                "sim_s": round(steps * dt, 1), "wall_s": round(time.perf_counter() - t0, 2),
+                "policy_ms_per_step": round(policy_s / max(1, steps) * 1e3, 3)})
+    if video:
+        res["video"] = str(video)
+    return res
+
+
+def _worker(args):
+    return run_episode(*args)
+
+
+def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 1,
+             video: str | None = None, video_episodes="0", limit: int | None = None,
+             progress: bool = True) -> dict:
+    from bevkit.agents import load_agent
+    agent = load_agent(agent_ref)
+    obs = obs or agent.pipeline
+    agent.check_obs(obs)
+    from bevkit.env.pipelines import Pipeline
+    Pipeline(obs).check_available()
+    episodes = suite_episodes(suite)
+    if limit:
+        episodes = episodes[:limit]
+    if workers < 1:
+        raise BevkitError("--workers must be at least 1")
+    chosen = set()
+    if video:
+        if str(video_episodes) == "all":
+            chosen = {e["index"] for e in episodes}
+        else:
+            try:
+                chosen = {int(x) for x in str(video_episodes).split(",") if x.strip()}
+            except ValueError:
+                raise BevkitError("--video-episodes must be 'all' or indices like 0,3") from None
+        Path(video).mkdir(parents=True, exist_ok=True)
+    ref = str(agent.folder)
+    jobs = [(ref, e, obs, str(Path(video) / f"{suite}-{e['index']:02d}-{e['town']}.mp4")
+             if video and e["index"] in chosen else None) for e in episodes]
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+    if workers == 1:
+        results = [run_episode(*j) for j in tqdm(jobs, desc=f"eval {suite}", disable=not progress)]
+    else:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            results = list(tqdm(pool.imap(_worker, jobs), total=len(jobs),
+                                desc=f"eval {suite}", disable=not progress))
+    summary = summarise(results)
+    summary["policy_ms_per_step"] = float(np.mean([r["policy_ms_per_step"] for r in results]))
+    out = {"suite": suite, "suite_version": SUITE_VERSION, "suite_hash": suite_hash(suite),
+           "agent": agent.name, "agent_folder": ref, "obs": obs,
+           "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
+           "wall_s": round(time.perf_counter() - t0, 1), "workers": workers}
+    out["table"] = format_table(out)
+    return out
+
+
+def format_table(res: dict) -> str:
+    lines = [f"{res['agent']} on {res['suite']} (v{res['suite_version']}, obs {res['obs']})",
+             f"{'#':>3} {'town':7} {'seed':>5} {'DS':>6} {'RC':>6} {'IS':>6} {'veh':>4} "
+             f"{'ped':>4} {'sta':>4} {'red':>4} {'out%':>5} end"]
+    for e in res["episodes"]:
+        c = e["counts"]
+        lines.append(f"{e['index']:3d} {e['town']:7} {e['seed']:5d} {e['DS']:6.3f} "
+                     f"{e['RC']:6.3f} {e['IS']:6.3f} {c['collision_vehicle']:4d} "
+                     f"{c['collision_pedestrian']:4d} {c['collision_static']:4d} "
+                     f"{c['red_light']:4d} {100 * e['outside_share']:5.1f} {e['end']}")
+    m = res["mean"]
+    lines.append(f"mean DS {m['DS']:.3f}  RC {m['RC']:.3f}  IS {m['IS']:.3f}  "
+                 f"(std over episodes {m['DS_std']:.3f}, {m['RC_std']:.3f}, {m['IS_std']:.3f}); "
+                 f"{m['driven_km']:.2f} km; per km: "
+                 + ", ".join(f"{k} {v:.2f}" for k, v in m["per_km"].items()))
+    return "\n".join(lines)
+
+
+def drive_command(agent: str, suite: str, obs: str | None = None, workers: int = 1,
+                  video: str | None = None, video_episodes="0", limit: int | None = None) -> dict:
+    """What `bevkit eval drive` runs."""
+    return evaluate(agent, suite, obs, workers, video, video_episodes, limit)

@@ -1,0 +1,136 @@
+"""The ROACH policy (SPEC 11): BEV conv encoder, measurement MLP, joint layers, a Beta policy
+head and a value head.
+
+Paper sizes (192 px): six conv layers with ReLU and no padding, 15->8 (k5 s2), 8->16 (k5 s2),
+16->32 (k5 s2), 32->64 (k3 s2), 64->128 (k3 s2), 128->256 (k3 s1), flattened (1024 = 256 x 2 x 2);
+measurements 6->256->256; joint (flat + 256) -> 512 -> 256; policy 256->256->256 then two
+Linear(256->2) + Softplus giving Beta alpha and beta per action dimension (acceleration, steer);
+value 256->256->256->1.
+
+alpha = softplus(.) + 1 and beta = softplus(.) + 1: ROACH's choice, which keeps both above 1 so the
+Beta is unimodal and its mode (alpha-1)/(alpha+beta-2) is defined (evaluation uses the mode).
+Action a = 2x - 1 with x ~ Beta(alpha, beta).
+
+Other input sizes (`conv_strides`): the kernels and channels stay; strides change so that the
+flattened map is at least 1x1 without padding. 96 px (cpu): (2, 2, 2, 1, 2, 1) -> 256 x 1 x 1;
+48 px (tiny): (2, 1, 2, 1, 1, 1) -> 256 x 1 x 1. The SPEC (after the thesis) adapts the *first*
+layers; at 96 px that means a stride-1 first layer (96->92, then ROACH's strides, 1024 flat),
+which we measured at 5.4 ms per sample forward+backward on one core against 1.7 ms for the
+variant used here, so the cpu preset changes layer 4 instead. Both are recorded in the
+checkpoint (`RoachPolicy.spec()`), which is what loading checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.distributions import Beta
+
+CHANNELS = (8, 16, 32, 64, 128, 256)
+KERNELS = (5, 5, 5, 3, 3, 3)
+ROACH_STRIDES = (2, 2, 2, 2, 2, 1)
+STRIDES = {192: ROACH_STRIDES, 96: (2, 2, 2, 1, 2, 1), 48: (2, 1, 2, 1, 1, 1)}
+X_EPS = 1e-4     # Beta samples are kept inside (eps, 1 - eps) for finite log-probs
+
+
+def conv_out(size: int, strides) -> int:
+    for k, s in zip(KERNELS, strides):
+        size = (size - k) // s + 1
+        if size < 1:
+            return 0
+    return size
+
+
+def conv_strides(size: int) -> tuple[int, ...]:
+    """Strides for a square input of `size` px (see the module docstring)."""
+    if size in STRIDES:
+        return STRIDES[size]
+    strides = list(ROACH_STRIDES)
+    # relax stride-2 layers to stride 1, deepest first, until the output is at least 1x1
+    for i in reversed(range(len(strides))):
+        if conv_out(size, strides) >= 1:
+            break
+        strides[i] = 1
+    if conv_out(size, strides) < 1:
+        raise ValueError(f"BEV of {size} px is too small for the ROACH encoder")
+    return tuple(strides)
+
+
+def beta_mode(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """Mode of Beta(alpha, beta) for alpha, beta > 1."""
+    return (alpha - 1) / (alpha + beta - 2)
+
+
+class RoachPolicy(nn.Module):
+    def __init__(self, in_channels: int = 15, size: int = 192, n_measurements: int = 6,
+                 n_actions: int = 2, strides=None):
+        super().__init__()
+        self.in_channels, self.size, self.n_measurements = in_channels, size, n_measurements
+        self.strides = tuple(strides) if strides else conv_strides(size)
+        layers, c = [], in_channels
+        for co, k, s in zip(CHANNELS, KERNELS, self.strides):
+            layers += [nn.Conv2d(c, co, k, s), nn.ReLU()]
+            c = co
+        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        out = conv_out(size, self.strides)
+        if out < 1:
+            raise ValueError(f"strides {self.strides} do not fit a {size} px BEV")
+        self.flat = CHANNELS[-1] * out * out
+        self.measure = nn.Sequential(nn.Linear(n_measurements, 256), nn.ReLU(),
+                                     nn.Linear(256, 256), nn.ReLU())
+        self.joint = nn.Sequential(nn.Linear(self.flat + 256, 512), nn.ReLU(),
+                                   nn.Linear(512, 256), nn.ReLU())
+        self.pi = nn.Sequential(nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU())
+        self.alpha = nn.Linear(256, n_actions)
+        self.beta = nn.Linear(256, n_actions)
+        self.value = nn.Sequential(nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 256),
+                                   nn.ReLU(), nn.Linear(256, 1))
+
+    def spec(self) -> dict:
+        return {"in_channels": self.in_channels, "size": self.size,
+                "n_measurements": self.n_measurements, "strides": list(self.strides),
+                "input_shape": [self.in_channels, self.size, self.size]}
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "RoachPolicy":
+        return cls(spec["in_channels"], spec["size"], spec["n_measurements"],
+                   strides=spec.get("strides"))
+
+    def features(self, bev: torch.Tensor, meas: torch.Tensor) -> torch.Tensor:
+        if bev.dtype == torch.uint8:
+            bev = bev.float() / 255.0
+        return self.joint(torch.cat([self.cnn(bev), self.measure(meas.float())], -1))
+
+    def forward(self, bev, meas):
+        """-> alpha (B, 2), beta (B, 2), value (B,)."""
+        h = self.features(bev, meas)
+        p = self.pi(h)
+        alpha = F.softplus(self.alpha(p)) + 1.0
+        beta = F.softplus(self.beta(p)) + 1.0
+        return alpha, beta, self.value(h).squeeze(-1)
+
+    def dist(self, bev, meas):
+        alpha, beta, value = self(bev, meas)
+        return Beta(alpha, beta), value
+
+    @torch.no_grad()
+    def act(self, bev, meas, deterministic: bool = True):
+        """Actions in [-1, 1]^2 (the Beta mode when deterministic) and x in (0, 1)."""
+        alpha, beta, value = self(bev, meas)
+        x = beta_mode(alpha, beta) if deterministic else Beta(alpha, beta).sample()
+        x = x.clamp(X_EPS, 1 - X_EPS)
+        return 2 * x - 1, x, value
+
+
+def log_prob_x(dist: Beta, x: torch.Tensor) -> torch.Tensor:
+    """Sum over action dims of log Beta(x) (x in (0, 1)); the action a = 2x - 1 adds
+    -2 log 2, a constant dropped in PPO ratios."""
+    return dist.log_prob(x.clamp(X_EPS, 1 - X_EPS)).sum(-1)
+
+
+def log_prob_action(dist: Beta, a: torch.Tensor) -> torch.Tensor:
+    """log density of the action a = 2x - 1 (change of variables)."""
+    return log_prob_x(dist, (a + 1) / 2) - a.shape[-1] * math.log(2.0)

@@ -1,0 +1,1 @@
+"""Training: the privileged PPO agent (`bevkit.train.ppo`)."""

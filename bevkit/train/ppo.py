@@ -1,0 +1,495 @@
+"""PPO for the privileged ROACH agent (SPEC 12), the whole algorithm in one module (CleanRL style).
+
+Per update: a rollout of ``n_steps`` steps in each of ``n_envs`` environments (gymnasium vector
+env, same-step autoreset), GAE(gamma, lambda), advantages normalised over the rollout, then
+``n_epochs`` passes of minibatches of ``batch_size`` with
+
+    loss = clipped policy loss - ent_coef * entropy + vf_coef * 0.5 (V - R)^2
+           + explore_coef * exploration loss
+
+The exploration loss (ROACH): for the ``explore_steps`` (100) steps up to and including a
+termination, KL(prior || policy) per action dimension -- acceleration prior Beta(2.5, 1) ("go")
+after being blocked, Beta(1, 1.5) ("stop") after a collision, a red-light run or a pedestrian in
+the ego's BEV footprint; steer prior Beta(1, 1) after leaving the route. The KL is averaged over
+the whole minibatch (unmarked steps contribute 0). Only steps of the current rollout can be marked
+(ROACH has the same limit).
+
+KL early stop: per epoch, the mean approximate KL ((r - 1) - log r) of the minibatches; above
+``kl_stop_factor x target_kl`` the epoch loop stops; after ``lr_halve_after`` such stops the
+learning rate halves (and the count restarts). Actions are stored as the Beta sample x in (0, 1).
+Truncations (none in training: no time limit) are treated as terminations.
+
+Hyper-parameters: one dataclass per preset (`PRESETS`): ``paper`` = ROACH, ``cpu`` = tuned to
+finish on 2 cores within ``max_minutes``, ``tiny`` = a few updates for tests.
+
+Output folder (``--out``): ``last.pt`` (resume state: policy, optimiser, counters, curve; torch
+``weights_only``-loadable), ``agent/`` (the frozen-agent format of `bevkit.agents`), ``curve.csv``,
+``curve.png``, ``train.json`` (the run's config). Running again with the same --out resumes from
+``last.pt`` (fresh environments: their episodes restart).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.distributions import Beta, kl_divergence
+
+from bevkit import BevkitError
+from bevkit.models.roach_policy import RoachPolicy, log_prob_x
+
+# exploration priors (alpha, beta) on the Beta of x = (a + 1) / 2
+PRIOR_GO = (2.5, 1.0)
+PRIOR_STOP = (1.0, 1.5)
+PRIOR_TURN = (1.0, 1.0)
+ACC_NONE, ACC_GO, ACC_STOP = 0, 1, 2
+
+
+@dataclass
+class PPOConfig:
+    preset: str = "cpu"
+    n_envs: int = 4
+    n_steps: int = 256                # per env per rollout
+    batch_size: int = 256
+    n_epochs: int = 4
+    lr: float = 2e-4
+    adam_eps: float = 1e-5
+    gamma: float = 0.99
+    gae_lambda: float = 0.9
+    clip: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float = 0.01
+    kl_stop_factor: float = 1.5
+    lr_halve_after: int = 8
+    explore_coef: float = 0.05
+    explore_steps: int = 100
+    total_steps: int = 10_000_000
+    max_minutes: float = 0.0          # wall-time budget over all resumes, 0 = none
+    vector: str = "sync"              # "sync" or "async" (one process per env)
+    torch_threads: int = 1
+    eval_every: int = 0               # updates between evaluations, 0 = none
+    eval_episodes: int = 2
+    eval_steps: int = 600
+    towns: tuple = ()                 # () = all six
+    env_overrides: tuple = ()         # simulator config overrides for training
+
+
+PRESETS = {
+    # ROACH: 12288 steps per rollout over the envs, batch 256, 20 epochs, lr 1e-5, 10 M steps
+    "paper": PPOConfig(preset="paper", n_envs=6, n_steps=2048, batch_size=256, n_epochs=20,
+                       lr=1e-5, target_kl=0.01, total_steps=10_000_000, vector="async",
+                       torch_threads=4, eval_every=20, eval_episodes=4, eval_steps=3000),
+    # 2 cores, under an hour: short rollouts, few epochs, a larger lr with a looser KL target
+    "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=2e-4,
+                     target_kl=0.02, total_steps=3_000_000, max_minutes=50.0, vector="sync",
+                     torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600),
+    "tiny": PPOConfig(preset="tiny", n_envs=2, n_steps=64, batch_size=64, n_epochs=2, lr=3e-4,
+                      target_kl=0.05, total_steps=256, max_minutes=0.0, vector="sync",
+                      torch_threads=1, eval_every=0, eval_episodes=1, eval_steps=50),
+}
+
+
+def get_ppo_config(preset: str, **changes) -> PPOConfig:
+    if preset not in PRESETS:
+        raise BevkitError(f"unknown PPO preset '{preset}'; choose one of {sorted(PRESETS)}")
+    cfg = dataclasses.replace(PRESETS[preset])
+    for k, v in changes.items():
+        if v is not None:
+            if not hasattr(cfg, k):
+                raise BevkitError(f"unknown PPO setting '{k}'")
+            setattr(cfg, k, type(getattr(cfg, k))(v) if not isinstance(
+                getattr(cfg, k), tuple) else tuple(v))
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# the pieces, each testable on its own
+
+def gae(rewards, values, dones, next_value, gamma, lam):
+    """rewards, values, dones: (T, N); dones[t] = the episode ended at step t. -> adv, returns."""
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(T)):
+        nv = next_value if t == T - 1 else values[t + 1]
+        nonterm = 1.0 - dones[t]
+        delta = rewards[t] + gamma * nv * nonterm - values[t]
+        last = delta + gamma * lam * nonterm * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def exploration_targets(dones: np.ndarray, reasons: np.ndarray, n: int = 100):
+    """For each termination at (t, i), mark the n steps up to and including t of env i (not
+    crossing the previous termination of env i). -> acceleration prior code (T, N) in
+    {ACC_NONE, ACC_GO, ACC_STOP} and a steer-prior mask (T, N)."""
+    from bevkit.env.roach_env import REASON_CODE
+    T, N = dones.shape
+    acc = np.zeros((T, N), np.int64)
+    steer = np.zeros((T, N), bool)
+    stop = {REASON_CODE[r] for r in ("collision", "red_light", "pedestrian_bev")}
+    for i in range(N):
+        prev = -1
+        for t in np.flatnonzero(dones[:, i]):
+            lo = max(prev + 1, t - n + 1)
+            r = int(reasons[t, i])
+            if r == REASON_CODE["blocked"]:
+                acc[lo:t + 1, i] = ACC_GO
+            elif r in stop:
+                acc[lo:t + 1, i] = ACC_STOP
+            elif r in (REASON_CODE["off_route"], REASON_CODE["route_deviation"]):
+                steer[lo:t + 1, i] = True
+            prev = t
+    return acc, steer
+
+
+def exploration_loss(dist: Beta, acc_code: torch.Tensor, steer_mask: torch.Tensor):
+    """Mean over the batch of KL(prior || policy) on the marked action dimensions."""
+    a, b = dist.concentration1, dist.concentration0
+    zero = torch.zeros((), dtype=a.dtype)
+    loss = torch.zeros(a.shape[0], dtype=a.dtype)
+    for code, (pa, pb) in ((ACC_GO, PRIOR_GO), (ACC_STOP, PRIOR_STOP)):
+        m = acc_code == code
+        if m.any():
+            kl = kl_divergence(Beta(torch.full_like(a[m, 0], pa), torch.full_like(a[m, 0], pb)),
+                               Beta(a[m, 0], b[m, 0]))
+            loss = loss.index_put((m.nonzero()[:, 0],), kl, accumulate=True)
+    if steer_mask.any():
+        m = steer_mask
+        kl = kl_divergence(Beta(torch.full_like(a[m, 1], PRIOR_TURN[0]),
+                                torch.full_like(a[m, 1], PRIOR_TURN[1])), Beta(a[m, 1], b[m, 1]))
+        loss = loss.index_put((m.nonzero()[:, 0],), kl, accumulate=True)
+    return loss.mean() if loss.numel() else zero
+
+
+# ---------------------------------------------------------------------------------------------
+# environments
+
+def make_vector_env(ppo: PPOConfig, obs: str, env_preset: str, seed: int, env_fn=None):
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode
+    from bevkit.env.roach_env import RoachEnv
+
+    def thunk():
+        if env_fn is not None:
+            return env_fn()
+        return RoachEnv(preset=env_preset, obs=obs, towns=list(ppo.towns) or None,
+                        training=True, overrides=list(ppo.env_overrides))
+    fns = [thunk] * ppo.n_envs
+    if ppo.vector == "async":
+        return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP,
+                                         context="spawn")
+    return gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def _final_reason(infos: dict, done: np.ndarray) -> np.ndarray:
+    """Termination reasons of the envs that just finished (same-step autoreset keeps the last
+    step's info under 'final_info')."""
+    out = np.zeros(len(done), np.int64)
+    fi = infos.get("final_info")
+    if fi is not None and "reason" in fi:
+        mask = fi.get("_reason", np.ones(len(done), bool))
+        out[mask] = np.asarray(fi["reason"])[mask]
+    elif "reason" in infos:
+        out[done] = np.asarray(infos["reason"])[done]
+    return out
+
+
+def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int,
+                    seed: int = 12345, towns=()) -> dict:
+    """A quick closed-loop check during training: `episodes` endless episodes of `steps` steps
+    (evaluation densities, Beta mode), scored like the endless suite."""
+    from bevkit.env.roach_env import RoachEnv
+    from bevkit.eval.scoring import NOMINAL_SPEED_MPS, score_episode
+    from bevkit.sim.layouts import TOWNS
+    towns = list(towns) or list(TOWNS)
+    env = RoachEnv(preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps)
+    res = []
+    for k in range(episodes):
+        o, info = env.reset(seed=seed + k, options={"town": towns[k % len(towns)],
+                                                     "seed": seed + k})
+        events, done = [], False
+        while not done:
+            bev = torch.as_tensor(o["bev"])[None]
+            meas = torch.as_tensor(o["measurements"])[None]
+            a, _, _ = policy.act(bev, meas, deterministic=True)
+            o, r, term, trunc, info = env.step(a[0].numpy())
+            events += info.get("events", [])
+            done = term or trunc
+        nominal = env.steps * env.world.dt * NOMINAL_SPEED_MPS
+        res.append(score_episode(events, info["route_completed_m"], nominal, info["driven_m"],
+                                 info["outside_m"]))
+    return {k: float(np.mean([r[k] for r in res])) for k in ("DS", "RC", "IS")}
+
+
+# ---------------------------------------------------------------------------------------------
+# the training loop
+
+def _jsonable(cfg: PPOConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Path = "runs/ppo",
+          env_preset: str | None = None, env_fn=None, progress: bool = True,
+          name: str | None = None) -> dict:
+    """Train (or resume) a PPO agent; returns a summary dict. `env_fn` replaces the driving env
+    (tests use a toy task with the same observation spaces)."""
+    import gymnasium as gym  # noqa: F401
+    from tqdm import tqdm
+    from bevkit.agents import git_revision, save_agent
+    from bevkit.config import get_config
+
+    env_preset = env_preset or ppo.preset
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, ppo.torch_threads))
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    name = name or out.name
+    env_cfg = get_config(env_preset, list(ppo.env_overrides)).to_dict()
+
+    envs = make_vector_env(ppo, obs, env_preset, seed, env_fn)
+    bev_space = envs.single_observation_space["bev"]
+    meas_space = envs.single_observation_space["measurements"]
+    C, H, W = bev_space.shape
+    M = meas_space.shape[0]
+    policy = RoachPolicy(C, H, M)
+    opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
+
+    state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
+             "episodes": 0, "resumes": 0, "curve": [], "evals": []}
+    ckpt = out / "last.pt"
+    if ckpt.exists():
+        saved = torch.load(ckpt, weights_only=True)
+        meta = saved["meta"]
+        if meta["obs"] != obs or meta["preset"] != ppo.preset or int(meta["seed"]) != seed:
+            raise BevkitError(
+                f"{out} holds a run with --obs {meta['obs']} --preset {meta['preset']} --seed "
+                f"{meta['seed']}; resume it with those or choose another --out")
+        policy.load_state_dict(saved["policy"])
+        opt.load_state_dict(saved["optimizer"])
+        state.update(saved["state"])
+        state["resumes"] += 1
+        torch.set_rng_state(saved["torch_rng"])
+        print(f"resuming {out} at step {state['global_step']} (update {state['update']})",
+              flush=True)
+    for g in opt.param_groups:
+        g["lr"] = state["lr"]
+
+    meta = {"name": name, "obs": obs, "preset": ppo.preset, "env_preset": env_preset,
+            "seed": seed, "ppo": _jsonable(ppo), "env_config": env_cfg,
+            "git_revision": git_revision(), "algorithm": "PPO (bevkit.train.ppo)"}
+    (out / "train.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+
+    T, N = ppo.n_steps, ppo.n_envs
+    batch = T * N
+    buf_bev = torch.zeros((T, N, C, H, W), dtype=torch.uint8)
+    buf_meas = torch.zeros((T, N, M))
+    buf_x = torch.zeros((T, N, 2))
+    buf_logp = torch.zeros((T, N))
+    buf_rew = torch.zeros((T, N))
+    buf_done = torch.zeros((T, N))
+    buf_val = torch.zeros((T, N))
+    buf_reason = np.zeros((T, N), np.int64)
+
+    o, _ = envs.reset(seed=[seed * 10_000 + state["resumes"] * 1000 + i for i in range(N)])
+    ep_ret = np.zeros(N)
+    ep_len = np.zeros(N, np.int64)
+    recent: list[float] = [c["ep_return"] for c in state["curve"][-20:]]
+    t_start = time.perf_counter()
+    elapsed0 = state["elapsed_s"]
+    env_time = 0.0
+    budget_s = ppo.max_minutes * 60.0 if ppo.max_minutes > 0 else math.inf
+    bar = tqdm(total=ppo.total_steps, initial=state["global_step"], unit="step",
+               disable=not progress, desc=f"ppo {name}", dynamic_ncols=True)
+    steps_this_run = 0
+
+    def save():
+        state["elapsed_s"] = elapsed0 + time.perf_counter() - t_start
+        tmp = out / "last.pt.tmp"
+        torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(),
+                    "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed")},
+                    "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(ckpt)
+        save_agent(out / "agent", policy, {**meta, "training": {
+            k: state[k] for k in ("global_step", "update", "elapsed_s", "episodes")},
+            "last_eval": state["evals"][-1] if state["evals"] else None})
+        write_curve(out, state)
+
+    stopped = "total_steps"
+    while state["global_step"] < ppo.total_steps:
+        if elapsed0 + time.perf_counter() - t_start >= budget_s:
+            stopped = "max_minutes"
+            break
+        # ---- rollout
+        policy.eval()
+        for t in range(T):
+            bev = torch.as_tensor(o["bev"])
+            meas = torch.as_tensor(o["measurements"], dtype=torch.float32)
+            with torch.no_grad():
+                dist, value = policy.dist(bev, meas)
+                x = dist.sample().clamp(1e-4, 1 - 1e-4)
+                logp = log_prob_x(dist, x)
+            buf_bev[t], buf_meas[t], buf_x[t], buf_logp[t], buf_val[t] = bev, meas, x, logp, value
+            t0 = time.perf_counter()
+            o, r, term, trunc, infos = envs.step((2 * x - 1).numpy())
+            env_time += time.perf_counter() - t0
+            done = np.logical_or(term, trunc)
+            buf_rew[t] = torch.as_tensor(r, dtype=torch.float32)
+            buf_done[t] = torch.as_tensor(done, dtype=torch.float32)
+            buf_reason[t] = _final_reason(infos, done)
+            ep_ret += r
+            ep_len += 1
+            for i in np.flatnonzero(done):
+                state["episodes"] += 1
+                recent.append(float(ep_ret[i]))
+                recent = recent[-20:]
+                state["curve"].append({"step": state["global_step"] + (t + 1) * N,
+                                       "ep_return": float(ep_ret[i]),
+                                       "ep_len": int(ep_len[i]),
+                                       "reason": int(buf_reason[t, i])})
+                ep_ret[i], ep_len[i] = 0.0, 0
+        state["global_step"] += batch
+        steps_this_run += batch
+        bar.update(batch)
+
+        # ---- advantages and exploration targets
+        with torch.no_grad():
+            _, next_value = policy.dist(torch.as_tensor(o["bev"]),
+                                        torch.as_tensor(o["measurements"], dtype=torch.float32))
+        adv, ret = gae(buf_rew, buf_val, buf_done, next_value, ppo.gamma, ppo.gae_lambda)
+        acc_code, steer_mask = exploration_targets(buf_done.numpy() > 0.5, buf_reason,
+                                                   ppo.explore_steps)
+        f = lambda a: a.reshape((batch,) + a.shape[2:])  # noqa: E731
+        b_bev, b_meas, b_x, b_logp = f(buf_bev), f(buf_meas), f(buf_x), f(buf_logp)
+        b_adv, b_ret = f(adv), f(ret)
+        b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)
+        b_acc = torch.as_tensor(acc_code.reshape(-1))
+        b_steer = torch.as_tensor(steer_mask.reshape(-1))
+
+        # ---- update
+        policy.train()
+        stats = {"pg": 0.0, "v": 0.0, "ent": 0.0, "exp": 0.0, "kl": 0.0, "epochs": 0}
+        for epoch in range(ppo.n_epochs):
+            perm = torch.randperm(batch)
+            kls = []
+            for s in range(0, batch, ppo.batch_size):
+                mb = perm[s: s + ppo.batch_size]
+                dist, value = policy.dist(b_bev[mb], b_meas[mb])
+                logp = log_prob_x(dist, b_x[mb])
+                logratio = logp - b_logp[mb]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    kls.append(float(((ratio - 1) - logratio).mean()))
+                a = b_adv[mb]
+                pg = torch.max(-a * ratio, -a * ratio.clamp(1 - ppo.clip, 1 + ppo.clip)).mean()
+                v_loss = 0.5 * ((value - b_ret[mb]) ** 2).mean()
+                ent = dist.entropy().sum(-1).mean()
+                exp_loss = exploration_loss(dist, b_acc[mb], b_steer[mb])
+                loss = pg - ppo.ent_coef * ent + ppo.vf_coef * v_loss + ppo.explore_coef * exp_loss
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), ppo.max_grad_norm)
+                opt.step()
+                stats["pg"] += pg.item()
+                stats["v"] += v_loss.item()
+                stats["ent"] += ent.item()
+                stats["exp"] += float(exp_loss.detach())
+            stats["epochs"] += 1
+            stats["kl"] = float(np.mean(kls))
+            if stats["kl"] > ppo.kl_stop_factor * ppo.target_kl:
+                state["kl_stops"] += 1
+                if state["kl_stops"] >= ppo.lr_halve_after:
+                    state["lr"] *= 0.5
+                    state["kl_stops"] = 0
+                    for g in opt.param_groups:
+                        g["lr"] = state["lr"]
+                break
+        state["update"] += 1
+        wall = time.perf_counter() - t_start
+        sps = steps_this_run / max(wall, 1e-9)
+        bar.set_postfix({"steps/s": f"{sps:.0f}",
+                         "ep_return": f"{np.mean(recent):.1f}" if recent else "-",
+                         "kl": f"{stats['kl']:.3f}", "lr": f"{state['lr']:.1e}"})
+        state.setdefault("updates", []).append({
+            "step": state["global_step"], "kl": stats["kl"], "epochs": stats["epochs"],
+            "lr": state["lr"], "entropy": stats["ent"] / max(1, stats["epochs"]),
+            "steps_per_s": sps, "env_share": env_time / max(wall, 1e-9)})
+        if ppo.eval_every and state["update"] % ppo.eval_every == 0:
+            policy.eval()
+            ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
+                                 towns=ppo.towns)
+            ev["step"] = state["global_step"]
+            state["evals"].append(ev)
+            bar.write(f"eval at {state['global_step']}: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
+                      f"IS {ev['IS']:.3f}")
+        if state["update"] % 5 == 0:
+            save()
+    bar.close()
+    envs.close()
+    save()
+    wall = time.perf_counter() - t_start
+    return {"out": str(out), "global_step": state["global_step"], "updates": state["update"],
+            "episodes": state["episodes"], "elapsed_s": state["elapsed_s"], "stopped": stopped,
+            "steps_per_s": steps_this_run / max(wall, 1e-9),
+            "env_share": env_time / max(wall, 1e-9),
+            "recent_return": float(np.mean(recent)) if recent else None,
+            "last_eval": state["evals"][-1] if state["evals"] else None}
+
+
+def write_curve(out: Path, state: dict) -> None:
+    """curve.csv (episodes) and curve.png (episode return, and evaluation DS/RC/IS)."""
+    curve = state["curve"]
+    with open(out / "curve.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "ep_return", "ep_len", "reason"])
+        for c in curve:
+            w.writerow([c["step"], f"{c['ep_return']:.3f}", c["ep_len"], c["reason"]])
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    if curve:
+        s = np.array([c["step"] for c in curve])
+        r = np.array([c["ep_return"] for c in curve])
+        axes[0].plot(s, r, ".", ms=2, alpha=0.3, color="tab:blue")
+        k = max(1, min(50, len(r) // 10))
+        if len(r) >= k:
+            axes[0].plot(s[k - 1:], np.convolve(r, np.ones(k) / k, "valid"), color="tab:blue",
+                         label=f"mean of {k}")
+            axes[0].legend()
+    axes[0].set_xlabel("environment steps")
+    axes[0].set_ylabel("episode return")
+    axes[0].set_title("training")
+    ev = state.get("evals", [])
+    if ev:
+        s = [e["step"] for e in ev]
+        for key in ("DS", "RC", "IS"):
+            axes[1].plot(s, [e[key] for e in ev], "o-", label=key)
+        axes[1].legend()
+    axes[1].set_xlabel("environment steps")
+    axes[1].set_title("periodic evaluation (Beta mode)")
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=90)
+    plt.close(fig)
+
+
+def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int | None = None,
+                  max_minutes: float | None = None, progress: bool = True) -> dict:
+    """What `bevkit train ppo` runs."""
+    from bevkit.env.pipelines import Pipeline
+    Pipeline(obs).check_available()
+    ppo = get_ppo_config(preset, total_steps=total_steps, max_minutes=max_minutes)
+    os.environ.setdefault("OMP_NUM_THREADS", str(ppo.torch_threads))
+    return train(ppo, obs=obs, seed=seed, out=out, progress=progress)

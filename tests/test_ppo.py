@@ -1,0 +1,181 @@
+"""The ROACH policy and the PPO trainer (issue 7)."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from torch.distributions import Beta
+
+from bevkit import BevkitError
+from bevkit.env.roach_env import REASON_CODE
+from bevkit.models.roach_policy import (RoachPolicy, beta_mode, conv_strides, log_prob_action,
+                                        log_prob_x)
+from bevkit.train.ppo import (ACC_GO, ACC_NONE, ACC_STOP, exploration_loss,
+                              exploration_targets, gae, get_ppo_config, train)
+
+
+@pytest.mark.parametrize("size,flat", [(192, 1024), (96, 256), (48, 256)])
+def test_policy_shapes_per_preset(size, flat):
+    p = RoachPolicy(15, size, 6)
+    assert p.flat == flat and p.spec()["input_shape"] == [15, size, size]
+    if size == 192:
+        assert p.strides == (2, 2, 2, 2, 2, 1)          # ROACH's encoder at paper size
+    alpha, beta, v = p(torch.zeros(3, 15, size, size, dtype=torch.uint8), torch.zeros(3, 6))
+    assert alpha.shape == (3, 2) and v.shape == (3,)
+    assert (alpha > 1).all() and (beta > 1).all()      # softplus + 1
+    assert not any(isinstance(m, torch.nn.Conv2d) and m.padding != (0, 0) for m in p.modules())
+    assert conv_strides(64)                              # any other size adapts
+
+
+def test_beta_mode_and_log_prob_match_torch():
+    torch.manual_seed(0)
+    p = RoachPolicy(15, 48, 6)
+    bev, meas = torch.rand(4, 15, 48, 48), torch.randn(4, 6)
+    alpha, beta, _ = p(bev, meas)
+    dist = Beta(alpha, beta)
+    xs = torch.linspace(1e-3, 1 - 1e-3, 20001)
+    for i in range(4):
+        for d in range(2):
+            dens = Beta(alpha[i, d], beta[i, d]).log_prob(xs)
+            assert float(beta_mode(alpha, beta)[i, d].detach()) == pytest.approx(
+                float(xs[dens.argmax()]), abs=2e-4)
+    x = torch.rand(4, 2) * 0.98 + 0.01
+    assert torch.allclose(log_prob_x(dist, x), dist.log_prob(x).sum(-1))
+    a = 2 * x - 1
+    assert torch.allclose(log_prob_action(dist, a), dist.log_prob(x).sum(-1) - 2 * math.log(2))
+    act, xm, _ = p.act(bev, meas, deterministic=True)
+    assert torch.allclose(act, 2 * beta_mode(alpha, beta) - 1, atol=1e-6)
+
+
+def test_exploration_mask_covers_last_100_steps():
+    T, N = 300, 3
+    dones = np.zeros((T, N), bool)
+    reasons = np.zeros((T, N), np.int64)
+    dones[250, 0], reasons[250, 0] = True, REASON_CODE["collision"]
+    dones[40, 1], reasons[40, 1] = True, REASON_CODE["blocked"]
+    dones[120, 1], reasons[120, 1] = True, REASON_CODE["off_route"]
+    acc, steer = exploration_targets(dones, reasons, 100)
+    assert (acc[151:251, 0] == ACC_STOP).all() and (acc[:151, 0] == ACC_NONE).all()
+    assert (acc[251:, 0] == ACC_NONE).all() and acc[:, 0].astype(bool).sum() == 100
+    assert (acc[:41, 1] == ACC_GO).all() and (acc[41:, 1] == ACC_NONE).all()
+    # the next episode's mask starts after the previous termination
+    assert steer[41:121, 1].all() and not steer[:41, 1].any() and not steer[121:, 1].any()
+    assert not acc[:, 2].any() and not steer[:, 2].any()
+    for r in ("red_light", "pedestrian_bev"):
+        reasons[250, 0] = REASON_CODE[r]
+        assert (exploration_targets(dones, reasons, 100)[0][151:251, 0] == ACC_STOP).all()
+
+
+def test_exploration_loss_is_kl_to_the_prior():
+    alpha = torch.tensor([[2.5, 3.0], [4.0, 1.0]], requires_grad=True)
+    beta = torch.tensor([[1.0, 3.0], [2.0, 1.0]])
+    d = Beta(alpha, beta)
+    none = exploration_loss(d, torch.tensor([ACC_NONE, ACC_NONE]), torch.tensor([False, False]))
+    assert float(none.detach()) == 0.0
+    go = exploration_loss(d, torch.tensor([ACC_GO, ACC_NONE]), torch.tensor([False, False]))
+    assert float(go.detach()) == pytest.approx(0.0, abs=1e-6)    # already the prior Beta(2.5, 1)
+    turn = exploration_loss(d, torch.tensor([ACC_NONE, ACC_NONE]), torch.tensor([True, True]))
+    from torch.distributions import kl_divergence
+    ref = kl_divergence(Beta(torch.ones(2), torch.ones(2)), Beta(alpha[:, 1], beta[:, 1])).mean()
+    assert float(turn.detach()) == pytest.approx(float(ref.detach()))
+    turn.backward()
+    assert alpha.grad is not None
+
+
+def test_gae_matches_a_direct_computation():
+    r = torch.tensor([[1.0], [0.0], [2.0]])
+    v = torch.tensor([[0.5], [0.2], [0.1]])
+    d = torch.tensor([[0.0], [1.0], [0.0]])
+    nv = torch.tensor([0.3])
+    adv, ret = gae(r, v, d, nv, 0.9, 0.8)
+    d2 = 2.0 + 0.9 * 0.3 - 0.1
+    d1 = 0.0 - 0.2                       # terminal: no bootstrap
+    d0 = 1.0 + 0.9 * 0.2 - 0.5
+    assert torch.allclose(adv[:, 0], torch.tensor([d0 + 0.72 * d1, d1, d2]))
+    assert torch.allclose(ret, adv + v)
+
+
+def test_presets_are_dataclasses_with_roach_values():
+    p = get_ppo_config("paper")
+    assert (p.lr, p.adam_eps, p.n_envs * p.n_steps, p.batch_size, p.n_epochs) == (
+        1e-5, 1e-5, 12288, 256, 20)
+    assert (p.gamma, p.gae_lambda, p.clip, p.ent_coef, p.vf_coef, p.max_grad_norm) == (
+        0.99, 0.9, 0.2, 0.01, 0.5, 0.5)
+    assert (p.target_kl, p.kl_stop_factor, p.lr_halve_after, p.explore_coef,
+            p.explore_steps) == (0.01, 1.5, 8, 0.05, 100)
+    assert get_ppo_config("cpu").max_minutes <= 60
+    with pytest.raises(BevkitError):
+        get_ppo_config("huge")
+
+
+class ToyTask(gym.Env):
+    """A tiny task with the driving env's spaces: the bev tells which acceleration to take
+    (+0.6 or -0.6, shown as a bright or dark frame and as the first measurement); reward
+    1 - |a - target| - 0.2 |steer|, 16 steps."""
+
+    def __init__(self):
+        self.observation_space = spaces.Dict({
+            "bev": spaces.Box(0, 255, (15, 48, 48), np.uint8),
+            "measurements": spaces.Box(-1, 1, (6,), np.float32)})
+        self.action_space = spaces.Box(-1, 1, (2,), np.float32)
+
+    def _obs(self):
+        self.target = 0.6 if self.np_random.random() < 0.5 else -0.6
+        bev = np.full((15, 48, 48), 255 if self.target > 0 else 0, np.uint8)
+        meas = np.zeros(6, np.float32)
+        meas[0] = 1.0 if self.target > 0 else -1.0
+        return {"bev": bev, "measurements": meas}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {"reason": 0}
+
+    def step(self, action):
+        r = 1.0 - abs(float(action[0]) - self.target) - 0.2 * abs(float(action[1]))
+        self.t += 1
+        done = self.t >= 16
+        return self._obs(), r, done, False, {"reason": REASON_CODE["timeout"] if done else 0}
+
+
+def test_ppo_improves_the_return_on_a_tiny_task(tmp_path):
+    ppo = get_ppo_config("tiny", n_envs=4, n_steps=64, batch_size=128, n_epochs=4, lr=1e-3,
+                         total_steps=2048, target_kl=1.0, ent_coef=0.0)
+    s = train(ppo, seed=0, out=tmp_path / "toy", env_fn=ToyTask, progress=False)
+    curve = torch.load(tmp_path / "toy" / "last.pt", weights_only=True)["state"]["curve"]
+    first = np.mean([c["ep_return"] for c in curve[:16]])
+    last = np.mean([c["ep_return"] for c in curve[-16:]])
+    assert last > first + 1.5, (first, last)   # random: about 4.5 of 16
+    assert (tmp_path / "toy" / "curve.png").is_file() and s["global_step"] == 2048
+
+
+def test_resume_continues_and_refuses_another_setup(tmp_path):
+    ppo = get_ppo_config("tiny", total_steps=128)
+    out = tmp_path / "run"
+    train(ppo, seed=1, out=out, env_fn=ToyTask, progress=False)
+    ppo.total_steps = 256
+    s = train(ppo, seed=1, out=out, env_fn=ToyTask, progress=False)
+    assert s["global_step"] == 256 and s["updates"] == 2
+    saved = torch.load(out / "last.pt", weights_only=True)
+    assert saved["state"]["resumes"] == 1
+    with pytest.raises(BevkitError, match="resume it with those"):
+        train(ppo, seed=2, out=out, env_fn=ToyTask, progress=False)
+
+
+def test_agent_trained_with_one_pipeline_is_refused_with_another(tmp_path):
+    from bevkit.agents import load_agent, save_agent
+    save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
+                                                         "preset": "tiny", "seed": 0})
+    agent = load_agent(str(tmp_path / "a"), obs="privileged")
+    a = agent.act({"bev": np.zeros((15, 48, 48), np.uint8),
+                   "measurements": np.zeros(6, np.float32)})
+    assert a.shape == (2,) and np.abs(a).max() <= 1
+    load_agent(str(tmp_path / "a"), obs="pred_road_lane")        # same meaning: allowed
+    with pytest.raises(BevkitError, match="'toy' was trained with observation pipeline "
+                                          "'privileged'.*cannot run with 'no_road_lane'"):
+        load_agent(str(tmp_path / "a"), obs="no_road_lane")
+    with pytest.raises(BevkitError, match="no agent"):
+        load_agent(str(tmp_path / "missing"))

@@ -1,0 +1,92 @@
+"""Closed-loop scoring (DS, RC, IS) and suites (issue 7)."""
+
+import pytest
+
+from bevkit import BevkitError
+from bevkit.eval.drive import SUITES, suite_episodes, suite_hash
+from bevkit.eval.scoring import PENALTIES, infraction_score, score_episode, summarise
+
+
+def ev(*kinds):
+    return [{"type": k} for k in kinds]
+
+
+def test_vehicle_collision_and_red_light_at_full_completion_give_042():
+    s = score_episode(ev("collision_vehicle", "red_light"), 500.0, 500.0, 500.0, 0.0)
+    assert s["RC"] == 1.0
+    assert s["IS"] == pytest.approx(0.42)
+    assert s["DS"] == pytest.approx(0.42)
+    assert s["counts"]["collision_vehicle"] == 1 and s["counts"]["red_light"] == 1
+
+
+def test_leaderboard_penalties():
+    assert PENALTIES == {"collision_pedestrian": 0.50, "collision_vehicle": 0.60,
+                         "collision_static": 0.65, "red_light": 0.70, "stop_sign": 0.80}
+    for kind, p in PENALTIES.items():
+        assert infraction_score({kind: 1}) == pytest.approx(p)
+        assert infraction_score({kind: 2}) == pytest.approx(p * p)
+    assert infraction_score({}) == 1.0
+
+
+def test_outside_route_lanes_share_and_clean_episode():
+    s = score_episode(ev("outside_route_lanes"), 250.0, 500.0, 400.0, 40.0)
+    assert s["RC"] == 0.5 and s["IS"] == pytest.approx(0.9) and s["DS"] == pytest.approx(0.45)
+    clean = score_episode([], 300.0, 300.0, 300.0, 0.0)
+    assert clean["DS"] == clean["RC"] == clean["IS"] == 1.0
+
+
+def test_deviation_and_blocked_carry_no_penalty_and_endless_rc_can_exceed_one():
+    s = score_episode(ev("route_deviation", "blocked"), 800.0, 720.0, 800.0, 0.0)
+    assert s["IS"] == 1.0 and s["RC"] == pytest.approx(800 / 720) and s["RC"] > 1
+
+
+def test_per_km_rates_and_suite_means():
+    a = score_episode(ev("collision_pedestrian"), 1000.0, 1000.0, 2000.0, 0.0)
+    assert a["per_km"]["collision_pedestrian"] == pytest.approx(0.5)
+    b = score_episode([], 500.0, 1000.0, 500.0, 0.0)
+    m = summarise([a, b])
+    assert m["DS"] == pytest.approx((0.5 + 0.5) / 2) and m["RC"] == pytest.approx(0.75)
+    assert m["IS"] == pytest.approx(0.75) and m["driven_km"] == pytest.approx(2.5)
+    assert m["per_km"]["collision_pedestrian"] == pytest.approx(0.4)
+
+
+def test_suites_are_fixed_and_versioned():
+    assert {"endless", "routes", "endless-cpu", "routes-cpu", "endless-tiny",
+            "routes-tiny"} <= set(SUITES)
+    eps = suite_episodes("endless-cpu")
+    assert len(eps) == 12 and len({e["town"] for e in eps}) == 6
+    assert all(e["duration_s"] == 180.0 for e in eps)
+    assert eps == suite_episodes("endless-cpu")                  # same list every time
+    assert suite_hash("endless-cpu") == suite_hash("endless-cpu")
+    assert all(e["route_mode"] == "route" for e in suite_episodes("routes-tiny"))
+    assert suite_episodes("endless")[0]["duration_s"] == 1200.0
+    with pytest.raises(BevkitError, match="unknown suite"):
+        suite_episodes("highway")
+
+
+def test_drive_harness_on_a_tiny_suite(tmp_path):
+    from bevkit.agents import save_agent
+    from bevkit.eval.drive import evaluate
+    from bevkit.models.roach_policy import RoachPolicy
+    save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
+                                                         "preset": "tiny", "seed": 0})
+    res = evaluate(str(tmp_path / "a"), "routes-tiny", limit=1, progress=False,
+                   video=str(tmp_path / "v"))
+    e = res["episodes"][0]
+    assert 0.0 <= e["RC"] <= 1.0 and 0.0 <= e["IS"] <= 1.0
+    assert e["DS"] == pytest.approx(e["RC"] * e["IS"])
+    assert (tmp_path / "v" / "routes-tiny-00-Town01.mp4").stat().st_size > 0
+    assert "mean DS" in res["table"] and res["suite_version"] >= 1
+    with pytest.raises(BevkitError, match="cannot run with 'target_heatmap'"):
+        evaluate(str(tmp_path / "a"), "routes-tiny", obs="target_heatmap", progress=False)
+
+
+def test_drive_harness_in_parallel_workers(tmp_path):
+    from bevkit.agents import save_agent
+    from bevkit.eval.drive import evaluate
+    from bevkit.models.roach_policy import RoachPolicy
+    save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
+                                                         "preset": "tiny", "seed": 0})
+    one = evaluate(str(tmp_path / "a"), "endless-tiny", workers=1, progress=False)
+    two = evaluate(str(tmp_path / "a"), "endless-tiny", workers=2, progress=False)
+    assert [e["DS"] for e in one["episodes"]] == [e["DS"] for e in two["episodes"]]

@@ -1,0 +1,100 @@
+"""Environment and training-loop speed (issue 7). Prints one JSON object with --json.
+
+env_steps_per_s: `RoachEnv` (cpu preset: 96 px BEV, no cameras), Town03 with 60 vehicles and
+100 pedestrians, one core; actions from the route follower (its time excluded), resets included
+when an episode ends. ppo_steps_per_s: the whole PPO loop (rollout + update) at the cpu preset,
+two updates of 1024 steps, one torch thread; env_share is the share of that time spent in
+env.step. highway_env_steps_per_s: stock highway-env `intersection-v1` with its default config
+(random actions), in the same run. Each figure is given per wall-clock second and per CPU
+second of this process (the latter is what one free core would give when the machine is busy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def bench_env(steps: int) -> dict:
+    from bevkit.env.roach_env import RoachEnv
+    from bevkit.sim.follower import RouteFollower
+    env = RoachEnv(preset="cpu", towns=["Town03"],
+                   overrides=["sim.vehicles=60", "sim.pedestrians=100"])
+    env.reset(seed=0)
+    f = RouteFollower()
+    resets, total, cpu = 0, 0.0, 0.0
+    for i in range(steps + 20):
+        c = f(env.world)
+        a = np.array([c.throttle if c.throttle > 0 else -c.brake, c.steer], np.float32)
+        t0, p0 = time.perf_counter(), time.process_time()
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+            resets += 1
+        if i >= 20:
+            total += time.perf_counter() - t0
+            cpu += time.process_time() - p0
+    return {"env_steps_per_s": round(steps / total, 1), "env_ms_per_step": round(
+        total / steps * 1e3, 3), "env_steps_per_cpu_s": round(steps / max(cpu, 1e-9), 1),
+        "env_resets": resets}
+
+
+def bench_ppo(updates: int) -> dict:
+    import torch
+    from bevkit.train.ppo import get_ppo_config, train
+    torch.set_num_threads(1)
+    ppo = get_ppo_config("cpu")
+    ppo.total_steps = updates * ppo.n_steps * ppo.n_envs
+    ppo.max_minutes = 0.0
+    ppo.eval_every = 0
+    p0 = time.process_time()
+    with tempfile.TemporaryDirectory() as d:
+        s = train(ppo, seed=0, out=d, progress=False)
+    cpu = time.process_time() - p0
+    return {"ppo_steps_per_s": round(s["steps_per_s"], 1), "ppo_env_share": round(
+        s["env_share"], 3), "ppo_steps": s["global_step"],
+        "ppo_steps_per_cpu_s": round(s["global_step"] / max(cpu, 1e-9), 1)}
+
+
+def bench_highway_env(steps: int) -> dict:
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+    env = gym.make("intersection-v1")
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    t0, p0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    dt, cpu = time.perf_counter() - t0, time.process_time() - p0
+    return {"highway_env_steps_per_s": round(steps / dt, 1),
+            "highway_env_steps_per_cpu_s": round(steps / max(cpu, 1e-9), 1)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--updates", type=int, default=2)
+    ap.add_argument("--highway-steps", type=int, default=200)
+    args = ap.parse_args()
+    out = {"preset": "cpu", "town": "Town03", "vehicles": 60, "pedestrians": 100}
+    out.update(bench_env(args.steps))
+    out.update(bench_ppo(args.updates))
+    out.update(bench_highway_env(args.highway_steps))
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)   # other work on the machine
+    out["cpus"] = os.cpu_count()
+    print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+
+
+if __name__ == "__main__":
+    main()
