@@ -47,7 +47,42 @@ class Pedestrians:
         self.size = np.stack([rng.uniform(0.35, 0.5, n), rng.uniform(0.5, 0.7, n)], -1)
         self.colour = np.stack([SHIRTS[rng.integers(0, len(SHIRTS), n)],
                                 TROUSERS[rng.integers(0, len(TROUSERS), n)]], 1)
+        self._crossings = self._lane_crossings()
         self.update_pose()
+
+    def _lane_crossings(self) -> dict[int, np.ndarray]:
+        """For each edge across the road: rows (lane, s on the lane, distance along the edge)
+        where it crosses a lane, precomputed so walkers on the road cost nothing to look up."""
+        out = {}
+        T = self.town.lanes
+        for e in np.flatnonzero(self.town.walk_edge_kind != SIDEWALK):
+            line = self.town.walk_edge_lines[e]
+            seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+            s_line = np.concatenate([[0.0], np.cumsum(seg)])
+            ts = np.arange(0.0, s_line[-1], 0.25)
+            pts = np.stack([np.interp(ts, s_line, line[:, 0]), np.interp(ts, s_line, line[:, 1])], -1)
+            best: dict[int, tuple[float, float, float]] = {}
+            for tpos, p in zip(ts, pts):
+                lanes, s, lat = T.near(p, 2.0)
+                for l, sv, la in zip(lanes, s, lat):
+                    if abs(la) < T.width[l] / 2 and (l not in best or abs(la) < best[l][2]):
+                        best[int(l)] = (sv, tpos, abs(la))
+            out[int(e)] = np.array([(l, v[0], v[1]) for l, v in best.items()]).reshape(-1, 3)
+        return out
+
+    def road_obstacles(self, reach: float = 2.6) -> tuple[np.ndarray, np.ndarray]:
+        """(lane, s) of walkers on the road within `reach` of where their path crosses a lane."""
+        lanes, ss = [], []
+        for k in np.flatnonzero(self.on_road):
+            rows = self._crossings.get(int(self.edge[k]))
+            if rows is None or len(rows) == 0:
+                continue
+            near = np.abs(rows[:, 2] - self.pos[k]) < reach
+            lanes.append(rows[near, 0])
+            ss.append(rows[near, 1])
+        if not lanes:
+            return np.zeros(0, np.int64), np.zeros(0)
+        return np.concatenate(lanes).astype(np.int64), np.concatenate(ss)
 
     def update_pose(self):
         g = self.base[self.edge] + np.clip(self.pos, 0, self.edge_len[self.edge])

@@ -134,18 +134,18 @@ class LaneTable:
         order = np.argsort(key, kind="stable")
         self._cell_order = order
         self._cell_keys = key[order]
+        n_cells = self.cell_shape[0] * self.cell_shape[1]
+        self._cell_start = np.searchsorted(self._cell_keys, np.arange(n_cells + 1))
 
     def _candidates(self, xy, rings: int) -> np.ndarray:
         c = np.floor(np.asarray(xy) / INDEX_CELL).astype(np.int64) - self.cell_min
         r = np.arange(-rings, rings + 1)
         cx = np.clip(c[0] + r, 0, self.cell_shape[0] - 1)
         cy = np.clip(c[1] + r, 0, self.cell_shape[1] - 1)
-        keys = np.unique((cx[:, None] * self.cell_shape[1] + cy[None, :]).ravel())
-        lo = np.searchsorted(self._cell_keys, keys, "left")
-        hi = np.searchsorted(self._cell_keys, keys, "right")
-        if not np.any(hi > lo):
-            return np.zeros(0, np.int64)
-        return np.concatenate([self._cell_order[a:b] for a, b in zip(lo, hi) if b > a])
+        keys = (np.unique(cx)[:, None] * self.cell_shape[1] + np.unique(cy)[None, :]).ravel()
+        lo, hi = self._cell_start[keys], self._cell_start[keys + 1]
+        spans = [self._cell_order[a:b] for a, b in zip(lo.tolist(), hi.tolist()) if b > a]
+        return np.concatenate(spans) if spans else np.zeros(0, np.int64)
 
     def position(self, lane: np.ndarray, s: np.ndarray, lateral=0.0):
         """Vectorised lane.position(s, lateral) and heading_at(s) from the samples."""
@@ -873,6 +873,19 @@ class _Builder:
         def to_px(p):
             return np.round((np.asarray(p) - lo) / res).astype(np.int32)
 
+        # a finer raster of the drivable area keeps poles and props off the road
+        road_res = 0.25
+        road_lo = lo
+        road = np.zeros((int(shape[0] / road_res) + 1, int(shape[1] / road_res) + 1), np.uint8)
+        for poly in self.road_polys:
+            cv2.fillPoly(road, [np.round((poly - road_lo) / road_res).astype(np.int32)], 1)
+        road = cv2.dilate(road, np.ones((7, 7), np.uint8))  # 0.75 m of clearance
+
+        def on_road(p) -> bool:
+            q = np.round((np.asarray(p) - road_lo) / road_res).astype(int)
+            return bool(road[np.clip(q[1], 0, road.shape[0] - 1), np.clip(q[0], 0, road.shape[1] - 1)])
+
+        self._on_road = on_road
         for poly in self.road_polys + self.sidewalk_polys:
             cv2.fillPoly(occ, [to_px(poly)], 1)
         for isl in getattr(self, "island", []):
@@ -916,7 +929,14 @@ class _Builder:
                 else:
                     q = np.asarray(lane.position(s, lat - 1.0))
                     props.append((q[0], q[1], 0.8, 0.8, float(lane.heading_at(s)), 1.0))  # box
+        props = [p for p in props if not on_road(p[:2])]
         for lt in self.lights:
+            # a pole that lands on a (curving) road moves to the nearest spot off it
+            if on_road(lt.pole_xy):
+                ring = [lt.pole_xy + r * np.array([math.cos(a), math.sin(a)])
+                        for r in np.arange(0.5, 12.0, 0.5)
+                        for a in np.linspace(0, 2 * math.pi, 24, endpoint=False)]
+                lt.pole_xy = next((q for q in ring if not on_road(q)), lt.pole_xy)
             props.append((lt.pole_xy[0], lt.pole_xy[1], 0.35, 0.35, 0.0, 5.5))
         self.props = np.asarray(props, float).reshape(-1, 6)
 

@@ -162,12 +162,10 @@ class World:
                 lanes.append(l)
                 ss.append(sv - self.ego.LENGTH / 2)
                 vs.append(self.ego.speed)
-        for k in np.flatnonzero(self.peds.on_road):
-            ln, s, lat = T.near(self.peds.xy[k], 2.6)
-            lanes += list(ln)
-            ss += list(s - 1.0)
-            vs += [0.0] * len(ln)
-        # pedestrians about to step off the kerb onto a crosswalk are treated the same
+        ln, s = self.peds.road_obstacles()
+        lanes += list(ln)
+        ss += list(s - 1.0)
+        vs += [0.0] * len(ln)
         return Obstacles(np.asarray(lanes, np.int64), np.asarray(ss, float),
                          np.asarray(vs, float))
 
@@ -194,9 +192,17 @@ class World:
         return np.unique(np.concatenate([lanes, side[side >= 0]]))
 
     def _waiting(self) -> bool:
-        """Legitimately stopped: at a red light, or behind a vehicle or pedestrian."""
+        """Legitimately stopped: at a red light, behind a vehicle or pedestrian, or at a
+        junction mouth while NPCs hold a connector crossing the ego's."""
         if self.monitor.affected_by_red(self.ego.position, self.ego.heading, self.light_state):
             return True
+        town = self.town
+        ahead = self.route.lanes[self.progress: self.progress + 10]
+        conn = ahead[town.is_connector[ahead]]
+        if len(conn) and conn[0] != self.ego.lane_id:
+            conflicts = town.conflicts[int(conn[0])]
+            if conflicts.size and self.traffic.held_lanes()[conflicts].any():
+                return True
         c, s = math.cos(self.ego.heading), math.sin(self.ego.heading)
         for xy in (self.traffic.xy, self.peds.xy):
             if len(xy) == 0:
