@@ -87,12 +87,38 @@ class RouteFollower:
                 best = min(best, float(conn[0] - i0) - half_ego - 0.5)
         return best
 
+    @staticmethod
+    def _lane_change_blocked(world):
+        """(lane, s) of the ego's lane when its route changes lanes within 20 m and a vehicle
+        occupies the target lane beside it (10 m behind to 8 m ahead); otherwise None."""
+        town, tr = world.town, world.traffic
+        cur = world.ego.lane_id
+        if cur < 0 or town.road_of_lane[cur] < 0:
+            return None
+        ahead = world.route.lanes[world.progress: world.progress + 20]
+        sides = {int(town.left_of[cur]), int(town.right_of[cur])} - {-1}
+        target = next((int(l) for l in ahead if int(l) in sides), None)
+        if target is None:
+            return None
+        _, s, _, _ = town.lanes.localise(world.ego.position, world.ego.heading)
+        s_t = s * town.lanes.length[target] / town.lanes.length[cur]
+        rel = tr.s[tr.lane == target] - s_t
+        if ((rel > -10.0) & (rel < 8.0)).any():
+            return cur, s
+        return None
+
     def __call__(self, world) -> Control:
         ego_xy, yaw, v = world.ego.position, world.ego.heading, world.ego.speed
         route = world.route.points[world.progress: world.progress + 60]
         if len(route) < 2:
             return Control(0.0, 0.0, 1.0)
         look = LOOKAHEAD_MIN + LOOKAHEAD_GAIN * v
+        hold_lane = self._lane_change_blocked(world)
+        if hold_lane is not None:  # keep to the current lane until the gap opens
+            lane, s = hold_lane
+            T = world.town.lanes
+            ss = np.minimum(s + np.arange(0.0, 30.0), T.length[lane])
+            route = T.position(np.full(ss.size, lane), ss)[0]
         local = world_to_ego(route, ego_xy, yaw)
         dist = np.hypot(local[:, 0], local[:, 1])
         k = int(np.argmax(dist >= look)) if (dist >= look).any() else len(route) - 1
@@ -105,6 +131,8 @@ class RouteFollower:
         reach = np.arange(len(kappa), dtype=float)
         v_curve = np.sqrt(LAT_ACC / np.maximum(kappa, 1e-3))
         target = min(self.target_speed, float(np.min(np.sqrt(v_curve ** 2 + 2 * 2.0 * reach))))
+        if hold_lane is not None:
+            target = min(target, 3.0)
         if self.stop_for_hazards:
             free = self.hazard_distance(world)
             target = min(target, math.sqrt(max(0.0, 2 * 3.0 * max(0.0, free))))
