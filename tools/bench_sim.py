@@ -1,7 +1,8 @@
 """World-step benchmark (issue: foundation). Prints one JSON object.
 
 world_step_ms: bevkit's World.step with 60 NPC vehicles and 100 pedestrians (ego driven by the
-route follower, follower time excluded). highway_env_step_ms: stock highway-env
+route follower, follower time excluded); world_step_cpu_ms is the same in process CPU time,
+which a busy machine inflates less than wall time. highway_env_step_ms: stock highway-env
 `road.act(); road.step(dt)` with 60 IDMVehicles on the same RoadNetwork, same run. bev_ms: the
 privileged BEV layers per preset. Single thread.
 """
@@ -19,7 +20,7 @@ import numpy as np  # noqa: E402
 import cv2  # noqa: E402
 
 
-def bench_world(town: str, steps: int) -> tuple[float, object]:
+def bench_world(town: str, steps: int) -> tuple[float, float, object]:
     from bevkit.config import get_config
     from bevkit.sim.follower import RouteFollower
     from bevkit.sim.world import World
@@ -28,13 +29,14 @@ def bench_world(town: str, steps: int) -> tuple[float, object]:
     f = RouteFollower()
     for _ in range(20):
         w.step(f(w))
-    total = 0.0
+    total = cpu = 0.0
     for _ in range(steps):
         u = f(w)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         w.step(u)
         total += time.perf_counter() - t0
-    return total / steps * 1e3, w
+        cpu += time.process_time() - c0
+    return total / steps * 1e3, cpu / steps * 1e3, w
 
 
 def bench_highway_env(world, steps: int) -> float:
@@ -85,10 +87,11 @@ def main():
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    ms, world = bench_world(args.town, args.steps)
+    ms, cpu_ms, world = bench_world(args.town, args.steps)
     hw = bench_highway_env(world, args.hw_steps)
     res = {"town": args.town, "vehicles": int(len(world.traffic.s)),
            "pedestrians": int(len(world.peds.xy)), "world_step_ms": round(ms, 4),
+           "world_step_cpu_ms": round(cpu_ms, 4),
            "highway_env_step_ms": round(hw, 4), "speedup_vs_highway_env": round(hw / ms, 1),
            "bev_ms": bench_bev(world, 100)}
     print(json.dumps(res) if args.json else json.dumps(res, indent=2))

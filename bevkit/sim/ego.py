@@ -61,7 +61,8 @@ class EgoVehicle(Vehicle):
         self.control = control.clipped()
         target = -self.control.steer * MAX_STEER
         h = dt / substeps
-        for _ in range(substeps):
+        for i in range(substeps):
+            self._localise_now = i == substeps - 1  # once per step is enough
             step = np.clip(target - self.steering_angle, -MAX_STEER_RATE * h, MAX_STEER_RATE * h)
             self.steering_angle = float(self.steering_angle + step)
             acc = acceleration_of(self.control, self.speed)
@@ -73,7 +74,8 @@ class EgoVehicle(Vehicle):
 
     def on_state_update(self) -> None:
         # highway-env scans every lane here; bevkit's spatial index answers the same question
-        self.lane_id = self._localise(self.position, self.heading)
+        if getattr(self, "_localise_now", True):
+            self.lane_id = self._localise(self.position, self.heading)
 
     @property
     def gear(self) -> int:

@@ -59,6 +59,9 @@ class InfractionMonitor:
         self.static_corners = box_corners(self.static[:, :2], self.static[:, 4],
                                           self.static[:, 2], self.static[:, 3])
         self.static_r = np.hypot(self.static[:, 2], self.static[:, 3]) / 2
+        lines = np.array([lt.stop_line for lt in town.lights]).reshape(-1, 2, 2)
+        self.stop_mid = lines.mean(1)
+        self.stop_reach = np.linalg.norm(lines[:, 0] - lines[:, 1], axis=1) / 2 + 10.0
 
     def affected_by_red(self, xy, yaw, light_state) -> bool:
         """The red-light label: inside an active (red) stop zone of a lane it travels along."""
@@ -100,9 +103,10 @@ class InfractionMonitor:
                     events.append({"type": kind, "other": int(k), "t": round(t, 3)})
                 self.last_hit[key] = t
         # red light: crossing a stop line of a red light, moving along its approach
-        for li, lt in enumerate(town.lights):
-            if light_state[li] != RED:
-                continue
+        near = np.flatnonzero((np.hypot(*(self.stop_mid - np.asarray(xy)).T) < self.stop_reach)
+                              & (light_state == RED))
+        for li in near:
+            lt = town.lights[li]
             if abs(wrap_angle(yaw - lt.heading)) > math.pi / 2:
                 continue
             if _segments_cross(prev_xy, xy, lt.stop_line[0], lt.stop_line[1]):

@@ -48,6 +48,12 @@ class Pedestrians:
         self.colour = np.stack([SHIRTS[rng.integers(0, len(SHIRTS), n)],
                                 TROUSERS[rng.integers(0, len(TROUSERS), n)]], 1)
         self._crossings = self._lane_crossings()
+        # the same, flat: rows of edge e are _cross_rows[_cross_start[e]:_cross_start[e + 1]]
+        n_edges = len(town.walk_edges)
+        counts = np.array([len(self._crossings.get(e, ())) for e in range(n_edges)])
+        self._cross_start = np.concatenate([[0], np.cumsum(counts)])
+        self._cross_rows = np.concatenate([self._crossings.get(e, np.zeros((0, 3)))
+                                           for e in range(n_edges)] + [np.zeros((0, 3))])
         self.update_pose()
 
     def _lane_crossings(self) -> dict[int, np.ndarray]:
@@ -72,17 +78,15 @@ class Pedestrians:
 
     def road_obstacles(self, reach: float = 2.6) -> tuple[np.ndarray, np.ndarray]:
         """(lane, s) of walkers on the road within `reach` of where their path crosses a lane."""
-        lanes, ss = [], []
-        for k in np.flatnonzero(self.on_road):
-            rows = self._crossings.get(int(self.edge[k]))
-            if rows is None or len(rows) == 0:
-                continue
-            near = np.abs(rows[:, 2] - self.pos[k]) < reach
-            lanes.append(rows[near, 0])
-            ss.append(rows[near, 1])
-        if not lanes:
+        k = np.flatnonzero(self.on_road)
+        lo, hi = self._cross_start[self.edge[k]], self._cross_start[self.edge[k] + 1]
+        n = hi - lo
+        if n.sum() == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        return np.concatenate(lanes).astype(np.int64), np.concatenate(ss)
+        rows = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n) + np.arange(n.sum())
+        cross = self._cross_rows[rows]
+        near = np.abs(cross[:, 2] - np.repeat(self.pos[k], n)) < reach
+        return cross[near, 0].astype(np.int64), cross[near, 1]
 
     def update_pose(self):
         g = self.base[self.edge] + np.clip(self.pos, 0, self.edge_len[self.edge])
