@@ -175,11 +175,14 @@ def test_red_light_run_and_label():
     assert any(labels) and not labels[-1]  # inside the stop zone before the line, not after
 
 
-def test_leaving_route_detected():
+def test_leaving_route_detected_once():
     w = World("Town06", tiny(vehicles=0, pedestrians=0), seed=2)
     events = _drive_until(w, lambda _: Control(-0.5, 0.5, 0.0), 80)   # veer left off the lane
-    assert any(e["type"] == "outside_route_lanes" for e in events)
-    assert w.monitor.outside_m > 0
+    outside = [e for e in events if e["type"] == "outside_route_lanes"]
+    assert outside and w.monitor.outside_m == pytest.approx(sum(e["m"] for e in outside), abs=0.05)
+    events += _drive_until(w, lambda _: Control(0.0, 0.5, 0.0), 150)   # and keep going away
+    assert w.distance_to_route() > 30
+    assert [e["type"] for e in events].count("route_deviation") == 1
 
 
 def test_route_follower_completes_distance():

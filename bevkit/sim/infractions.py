@@ -52,6 +52,7 @@ class InfractionMonitor:
         self.blocked_time_s = blocked_time_s
         self.last_hit: dict[tuple[str, int], float] = {}
         self.still_s = 0.0
+        self.deviated = False
         self.outside_m = 0.0
         self.driven_m = 0.0
         st = town.props
@@ -129,8 +130,9 @@ class InfractionMonitor:
                 self.outside_m += step_m
                 events.append({"type": "outside_route_lanes", "m": round(step_m, 3),
                                "t": round(t, 3)})
-        if dist_to_route > DEVIATION_M:
+        if dist_to_route > DEVIATION_M and not self.deviated:  # reported once per departure
             events.append({"type": "route_deviation", "t": round(t, 3)})
+        self.deviated = dist_to_route > DEVIATION_M
         # blocked
         if speed < BLOCKED_SPEED and not waiting:
             self.still_s += self.dt
