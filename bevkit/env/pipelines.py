@@ -25,6 +25,8 @@ is that list of meanings; `check_compatible` refuses a mismatch with a message n
 
 from __future__ import annotations
 
+import abc
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,16 +65,19 @@ class Obs:
 STOP = [n for n in ROACH_CHANNELS if n.startswith("stop")]
 
 
-class Transform:
+class Transform(abc.ABC):
+    """One named step of an observation pipeline; subclasses define both methods."""
+
     name = ""
     needs = ""  # for model-backed transforms: which checkpoint they need
 
+    @abc.abstractmethod
     def names(self, names: list[str], meas: list[str]) -> tuple[list[str], list[str]]:
         """Channel and measurement names after this transform (meanings, for compatibility)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def __call__(self, obs: Obs) -> None:
-        raise NotImplementedError
+        """Apply the transform to `obs` in place."""
 
 
 class Privileged(Transform):
