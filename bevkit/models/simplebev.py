@@ -27,9 +27,8 @@ Nothing is downloaded: the backbone is built with ``pretrained=False`` unless
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -53,7 +52,7 @@ _IMAGENET_STD = (0.229, 0.224, 0.225)
 # -------------------------------------------------------------------------------------------------
 @dataclass
 class SimpleBEVConfig:
-    backbone: str = "resnet18"             # a timm model name (features_only must work)
+    backbone: str = "efficientnet_b0"      # a timm model name (features_only must work)
     pretrained: str | None = None          # local weights file for the backbone, or None
     image_width: int = 160                 # model input per camera (data are resampled to it)
     image_height: int = 80
@@ -120,10 +119,13 @@ def _paper(**kw) -> SimpleBEVConfig:
 
 
 def _cpu(**kw) -> SimpleBEVConfig:
-    # resnet18 chosen over efficientnet_b0 by measurement (2-core CPU, batch 1, 3 x 160x80):
-    # the whole cpu-preset model forward takes ~0.7x the time with resnet18; see the module
-    # docstring of tests/test_simplebev.py / the session report for the numbers.
-    return SimpleBEVConfig(backbone="resnet18", image_width=160, image_height=80,
+    # Backbone chosen by measurement (CPU, 1 thread, batch 1, 3 x 160x80, best of 6):
+    # backbone alone resnet18 61 ms, efficientnet_b0 41 ms, mobilenetv3_large_100 24 ms; whole
+    # model 339 / 320 / 306 ms; training step (batch 2, fwd+bwd) 1574 / 1602 / 1776 ms. The
+    # voxel lifting and BEV decoder dominate, so the backbones are close; efficientnet_b0 is
+    # faster than resnet18 at inference with 2.6x fewer parameters, trains as fast, and is the
+    # paper backbone (one set of local pretrained weights serves both presets).
+    return SimpleBEVConfig(backbone="efficientnet_b0", image_width=160, image_height=80,
                            grid=96, feat_dim=64, bev_dim=64, out_size=96, **kw)
 
 
@@ -194,7 +196,9 @@ class VoxelLifter(nn.Module):
     that see each voxel. Works with feature maps of any resolution: pixel coordinates are
     normalised by the input image size with ``align_corners=False`` (the feature map covers the
     image edge to edge), so a stride-8 map and a full-resolution map are sampled at the same
-    places."""
+    places. Sampling uses border padding: a voxel whose centre projects inside the image but
+    within half a feature pixel of its edge takes the edge feature (no fade to zero); voxels
+    outside the image or behind the camera are removed by the validity mask."""
 
     def __init__(self, cfg: SimpleBEVConfig, rig: CameraRig | None = None, min_depth: float = 0.1):
         super().__init__()
@@ -209,7 +213,7 @@ class VoxelLifter(nn.Module):
             gx = (2.0 * uv[..., 0] + 1.0) / W - 1.0                # pixel centre u -> [-1, 1]
             gy = (2.0 * uv[..., 1] + 1.0) / H - 1.0
             grid = np.stack([gx, gy], -1)
-            grid[~ok] = -2.0                                       # outside: zero padding
+            grid[~ok] = 0.0                                        # finite; masked out below
             grids.append(grid)
             masks.append(ok)
         Z, Y, X = centres.shape[:3]
@@ -231,7 +235,7 @@ class VoxelLifter(nn.Module):
         acc = feats.new_zeros(B, C, Z, Y, X)
         for i in range(N):
             grid = self.grids[i].to(feats.dtype).expand(B, -1, -1, -1)
-            s = F.grid_sample(feats[:, i], grid, mode="bilinear", padding_mode="zeros",
+            s = F.grid_sample(feats[:, i], grid, mode="bilinear", padding_mode="border",
                               align_corners=False)                  # (B, C, Z*Y, X)
             acc = acc + s.view(B, C, Z, Y, X) * self.masks[i].to(feats.dtype)
         return acc * self.inv_count.to(feats.dtype)

@@ -1,0 +1,271 @@
+"""Red-light classifier (SPEC 11, thesis 4.3), in one file.
+
+Replaces the privileged stop-zone channels by one binary prediction: "is the ego affected by a
+red light?", from the front camera alone.
+
+``forward(images) -> (B,)`` logits, for front-camera images ``(B, 3, H, W)`` floats in [0, 1]
+(ImageNet normalisation happens inside; images of another size are bilinearly resized to the
+config's ``image_height x image_width`` first). The model is one timm backbone built with
+``num_classes=1`` (its own global pooling and a one-unit linear head).
+
+Presets (input H x W):
+
+* ``paper``: ``efficientnet_b0`` at 160 x 320, as in the thesis.
+* ``cpu``: ``resnet18`` at 80 x 160, chosen by measurement on a loaded 2-core CPU with timm
+  ``num_classes=1``. Forward, batch 1, best of 10: resnet18 ~37 ms (11.2 M params),
+  efficientnet_b0 ~37 ms (4.0 M), efficientnet_lite0 ~49 ms, mobilenetv3_large_100 ~85 ms,
+  mobilenetv3_small_050 ~12 ms (0.57 M). Adam train step, batch 16: resnet18 ~5.9 s,
+  mobilenetv3_small_050 ~6.1 s, mobilenetv3_large_100 ~8 s, efficientnet_b0 ~17 s (depthwise
+  convs are slow backward on CPU). resnet18 trains fastest, uses plain convs and is the
+  backbone family of the cpu SimpleBEV.
+* ``tiny``: ``mobilenetv3_small_050`` at 32 x 64, the smallest.
+
+Nothing is downloaded: ``pretrained`` is ``None`` (random init) or a local weights file that timm
+loads from disk (its 1000-class classifier is dropped because ``num_classes=1``).
+
+:func:`loss` is BCE with logits and ``pos_weight`` 2.0 (SPEC 11); :func:`metrics` reports
+accuracy, precision, recall, F1, AUROC, balanced accuracy and the confusion matrix from
+scikit-learn; :func:`check_compatible` refuses a checkpoint whose :func:`model_spec` differs.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from bevkit import BevkitError
+
+DEFAULT_POS_WEIGHT = 2.0
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+# -------------------------------------------------------------------------------------------------
+# config and presets
+# -------------------------------------------------------------------------------------------------
+@dataclass
+class RedLightConfig:
+    backbone: str = "resnet18"        # a timm model name
+    pretrained: str | None = None     # local weights file for the backbone, or None
+    image_height: int = 80            # model input (front camera resampled to it)
+    image_width: int = 160
+    drop_rate: float = 0.0            # dropout before the head (timm ``drop_rate``)
+
+    def __post_init__(self):
+        for key in ("image_height", "image_width"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 16:
+                raise BevkitError(f"RedLightConfig.{key} must be an integer >= 16, got {v!r}")
+        if not 0.0 <= self.drop_rate < 1.0:
+            raise BevkitError(f"RedLightConfig.drop_rate must be in [0, 1), got {self.drop_rate}")
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(height, width)."""
+        return (self.image_height, self.image_width)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RedLightConfig":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise BevkitError(f"unknown RedLightConfig fields: {sorted(unknown)}")
+        return cls(**d)
+
+
+def _camera(preset: str) -> tuple[int, int]:
+    from bevkit.config import get_config
+
+    cam = get_config(preset).cameras
+    return cam.height, cam.width
+
+
+def _paper(**kw) -> RedLightConfig:
+    h, w = _camera("paper")       # 160 x 320
+    return RedLightConfig(backbone="efficientnet_b0", image_height=h, image_width=w,
+                          drop_rate=0.2, **kw)
+
+
+def _cpu(**kw) -> RedLightConfig:
+    h, w = _camera("cpu")         # 80 x 160
+    return RedLightConfig(backbone="resnet18", image_height=h, image_width=w, **kw)
+
+
+def _tiny(**kw) -> RedLightConfig:
+    h, w = _camera("tiny")        # 32 x 64
+    return RedLightConfig(backbone="mobilenetv3_small_050", image_height=h, image_width=w, **kw)
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def preset_config(preset: str = "cpu", **overrides) -> RedLightConfig:
+    """The red-light config of a SPEC 2 preset, with field overrides (e.g. ``pretrained=...``)."""
+    if preset not in PRESETS:
+        raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
+    cfg = PRESETS[preset]()
+    return replace(cfg, **overrides) if overrides else cfg
+
+
+# -------------------------------------------------------------------------------------------------
+# the model
+# -------------------------------------------------------------------------------------------------
+def _make_backbone(cfg: RedLightConfig) -> nn.Module:
+    import timm
+
+    if cfg.backbone not in timm.list_models():
+        raise BevkitError(f"unknown timm backbone '{cfg.backbone}'")
+    kw = dict(num_classes=1, drop_rate=cfg.drop_rate)
+    if cfg.pretrained is None:
+        return timm.create_model(cfg.backbone, pretrained=False, **kw)
+    path = os.fspath(cfg.pretrained)
+    if not os.path.isfile(path):
+        raise BevkitError(f"pretrained backbone weights not found: {path} (nothing is "
+                          "downloaded; give a local file or None)")
+    return timm.create_model(cfg.backbone, pretrained=True,
+                             pretrained_cfg_overlay={"file": path}, **kw)
+
+
+class RedLightClassifier(nn.Module):
+    """``forward(images (B,3,H,W) in [0,1]) -> (B,)`` logits of "affected by a red light"."""
+
+    def __init__(self, cfg: RedLightConfig | None = None):
+        super().__init__()
+        self.cfg = cfg = cfg or preset_config("cpu")
+        self.net = _make_backbone(cfg)
+        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
+                             persistent=False)
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise BevkitError(f"red-light classifier expects images (B, 3, H, W) in [0, 1], got "
+                              f"{tuple(images.shape)}")
+        x = images.float()
+        if tuple(x.shape[-2:]) != self.cfg.image_size:
+            x = F.interpolate(x, size=self.cfg.image_size, mode="bilinear", align_corners=False,
+                              antialias=x.shape[-1] > self.cfg.image_width)
+        return (x - self.mean) / self.std
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(self.preprocess(images)).squeeze(-1)
+
+    @torch.no_grad()
+    def predict_proba(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self(images))
+
+
+def build(preset: str = "cpu", **overrides) -> RedLightClassifier:
+    """Convenience: ``RedLightClassifier(preset_config(preset, **overrides))``."""
+    return RedLightClassifier(preset_config(preset, **overrides))
+
+
+def n_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+# -------------------------------------------------------------------------------------------------
+# loss and metrics
+# -------------------------------------------------------------------------------------------------
+def loss(logit: torch.Tensor, label: torch.Tensor,
+         pos_weight: float = DEFAULT_POS_WEIGHT) -> torch.Tensor:
+    """Mean BCE with logits; ``pos_weight`` multiplies the positive (label 1) term."""
+    logit = logit.reshape(-1)
+    label = label.reshape(-1).to(logit.dtype)
+    if logit.shape != label.shape:
+        raise BevkitError(f"{logit.numel()} logits for {label.numel()} labels")
+    pw = torch.tensor(float(pos_weight), dtype=logit.dtype, device=logit.device)
+    return F.binary_cross_entropy_with_logits(logit, label, pos_weight=pw)
+
+
+def metrics(labels, scores, threshold: float = 0.5) -> dict:
+    """Binary classification report from scikit-learn.
+
+    ``labels`` in {0, 1}; ``scores`` probabilities (thresholded at ``threshold``: positive when
+    ``score >= threshold``). Returns plain Python numbers: ``n``, ``n_pos``, ``n_neg``,
+    ``threshold``, ``accuracy``, ``precision``, ``recall``, ``f1``, ``balanced_accuracy``,
+    ``auroc`` and ``confusion`` (``[[tn, fp], [fn, tp]]``, rows true 0/1, columns predicted 0/1).
+
+    Degenerate cases are reported, not raised: with one class in ``labels`` AUROC is undefined
+    and is ``None``, and balanced accuracy is the recall of the class present; precision with no
+    predicted positive and recall with no true positive are 0 (``zero_division=0``).
+    """
+    from sklearn import metrics as skm
+
+    y = np.asarray(labels).reshape(-1)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if y.shape != s.shape:
+        raise BevkitError(f"{y.size} labels for {s.size} scores")
+    if y.size == 0:
+        raise BevkitError("no samples to score")
+    if not np.isin(y, (0, 1)).all():
+        raise BevkitError("labels must be 0 or 1")
+    y = y.astype(int)
+    pred = (s >= threshold).astype(int)
+    one_class = np.unique(y).size < 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # sklearn warns on the one-class case handled below
+        out = {
+            "n": int(y.size),
+            "n_pos": int(y.sum()),
+            "n_neg": int(y.size - y.sum()),
+            "threshold": float(threshold),
+            "accuracy": float(skm.accuracy_score(y, pred)),
+            "precision": float(skm.precision_score(y, pred, zero_division=0)),
+            "recall": float(skm.recall_score(y, pred, zero_division=0)),
+            "f1": float(skm.f1_score(y, pred, zero_division=0)),
+            "balanced_accuracy": float(skm.balanced_accuracy_score(y, pred)),
+            "auroc": None if one_class else float(skm.roc_auc_score(y, s)),
+            "confusion": skm.confusion_matrix(y, pred, labels=[0, 1]).tolist(),
+        }
+    if one_class:
+        # recall of the class present (sklearn agrees, after a warning; made explicit here)
+        present = int(y[0])
+        out["balanced_accuracy"] = float((pred == present).mean())
+    return out
+
+
+# -------------------------------------------------------------------------------------------------
+# checkpoint guard
+# -------------------------------------------------------------------------------------------------
+def model_spec(cfg: RedLightConfig) -> dict:
+    """What a checkpoint records so a later load can be checked (JSON-friendly)."""
+    return {"model": "redlight",
+            "backbone": cfg.backbone,
+            "input_shape": [3, cfg.image_height, cfg.image_width],
+            "camera": "front",
+            "classes": ["red_light"]}
+
+
+def _norm(v):
+    if isinstance(v, (list, tuple)):
+        return [_norm(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _norm(x) for k, x in v.items()}
+    return v
+
+
+def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoint") -> None:
+    """Refuse a checkpoint ``spec`` that differs from ``expected`` in any field ``expected``
+    names (lists and tuples compare equal), with a one-line :class:`BevkitError` naming it."""
+    for key, want in expected.items():
+        if key not in spec:
+            raise BevkitError(f"{who} records no '{key}' (expected {want!r}); it was written by "
+                              "another model or an older bevkit")
+        if _norm(spec[key]) != _norm(want):
+            raise BevkitError(f"{who} mismatch in '{key}': checkpoint has {_norm(spec[key])!r}, "
+                              f"expected {_norm(want)!r}")
+
+
+__all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
+           "metrics", "n_params", "model_spec", "check_compatible", "DEFAULT_POS_WEIGHT"]
