@@ -1,6 +1,5 @@
 """Simulator behaviour: towns, fast path vs highway-env, lights, determinism, infractions."""
 
-import math
 
 import numpy as np
 import pytest

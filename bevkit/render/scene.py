@@ -751,7 +751,6 @@ class CameraRenderer:
         L: Lighting = maps["L"]
         ego_xy = np.asarray(snap.ego_xy, float)
         yaw = float(snap.ego_yaw)
-        c, s = math.cos(yaw), math.sin(yaw)
         imgs = {}
         t1 = time.perf_counter()
         t_sky = 0.0

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from bevkit.geometry import world_to_ego
-from bevkit.sim.ego import BRAKE_DEC, MAX_STEER, Control
+from bevkit.sim.ego import MAX_STEER, Control
 from bevkit.sim.town import GREEN
 
 LOOKAHEAD_MIN = 2.5

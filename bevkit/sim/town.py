@@ -500,7 +500,6 @@ class _Builder:
                              node=node)
 
     def _build_junctions(self):
-        L = self.L
         self.junctions: list[Junction] = []
         self.lights: list[Light] = []
         self.conn_lane_ids = []
@@ -562,7 +561,6 @@ class _Builder:
             dr_out = next(d for d in self.out_lanes[n] if self.road_dirs[d][0] == ri)
             roads.append((ang, dr_in, dr_out))
         roads.sort()
-        m = len(roads)
         delta = math.radians(14)
         # ring nodes: for each road, exit at ang - delta, entry at ang + delta (counter-clockwise)
         ring_ids = []

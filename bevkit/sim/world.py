@@ -22,7 +22,7 @@ from bevkit.sim.sensors import Sensors, targets_in_ego
 from bevkit.sim.state import Snapshot
 from bevkit.sim.traffic import Obstacles, Traffic
 from bevkit.render.weather import preset, sample_weather
-from bevkit.sim.town import GREEN, RED
+from bevkit.sim.town import GREEN
 
 ROUTE_AHEAD_M = 80
 ENDLESS_START_M = 1000.0
@@ -114,7 +114,6 @@ class World:
 
     # -- step ----------------------------------------------------------------------------------
     def step(self, control: Control) -> list[dict]:
-        town = self.town
         prev = self.ego.position.copy()
         self.ego.apply(control, self.dt, self.cfg.sim.substeps)
         self.t = round(self.t + self.dt, 6)
