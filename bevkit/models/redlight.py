@@ -40,6 +40,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from bevkit import BevkitError
+from bevkit.models.checkpoint import check_spec
 
 DEFAULT_POS_WEIGHT = 2.0
 
@@ -247,24 +248,9 @@ def model_spec(cfg: RedLightConfig) -> dict:
             "classes": ["red_light"]}
 
 
-def _norm(v):
-    if isinstance(v, (list, tuple)):
-        return [_norm(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _norm(x) for k, x in v.items()}
-    return v
-
-
 def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoint") -> None:
-    """Refuse a checkpoint ``spec`` that differs from ``expected`` in any field ``expected``
-    names (lists and tuples compare equal), with a one-line :class:`BevkitError` naming it."""
-    for key, want in expected.items():
-        if key not in spec:
-            raise BevkitError(f"{who} records no '{key}' (expected {want!r}); it was written by "
-                              "another model or an older bevkit")
-        if _norm(spec[key]) != _norm(want):
-            raise BevkitError(f"{who} mismatch in '{key}': checkpoint has {_norm(spec[key])!r}, "
-                              f"expected {_norm(want)!r}")
+    """Refuse a checkpoint whose spec differs from ``expected`` (see `checkpoint.check_spec`)."""
+    check_spec(spec, expected, who)
 
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
