@@ -79,12 +79,9 @@ class RouteFollower:
                 best = min(best, float(j - i0) - half_ego - 0.5)
                 break
         # junctions: wait at the mouth while an NPC holds a connector crossing ours
-        conn = np.flatnonzero(town.is_connector[lanes])
-        if conn.size and world.ego.lane_id != lanes[conn[0]]:
-            c = int(lanes[conn[0]])
-            conflicts = town.conflicts[c]
-            if conflicts.size and tr.held_lanes()[conflicts].any():
-                best = min(best, float(conn[0] - i0) - half_ego - 0.5)
+        k = world.held_crossing_ahead(len(lanes))
+        if k >= 0:
+            best = min(best, float(k - i0) - half_ego - 0.5)
         return best
 
     @staticmethod

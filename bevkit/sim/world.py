@@ -190,18 +190,26 @@ class World:
         side = np.concatenate([self.town.left_of[lanes], self.town.right_of[lanes]])
         return np.unique(np.concatenate([lanes, side[side >= 0]]))
 
+    def held_crossing_ahead(self, within: int) -> int:
+        """Route offset (metres from the last passed point) of the first junction connector
+        within `within` metres that the ego has not entered yet, if NPCs hold a connector
+        crossing it; -1 otherwise."""
+        town = self.town
+        ahead = self.route.lanes[self.progress: self.progress + within]
+        conn = np.flatnonzero(town.is_connector[ahead])
+        if conn.size and ahead[conn[0]] != self.ego.lane_id:
+            conflicts = town.conflicts[int(ahead[conn[0]])]
+            if conflicts.size and self.traffic.held_lanes()[conflicts].any():
+                return int(conn[0])
+        return -1
+
     def _waiting(self) -> bool:
         """Legitimately stopped: at a red light, behind a vehicle or pedestrian, or at a
         junction mouth while NPCs hold a connector crossing the ego's."""
         if self.monitor.affected_by_red(self.ego.position, self.ego.heading, self.light_state):
             return True
-        town = self.town
-        ahead = self.route.lanes[self.progress: self.progress + 10]
-        conn = ahead[town.is_connector[ahead]]
-        if len(conn) and conn[0] != self.ego.lane_id:
-            conflicts = town.conflicts[int(conn[0])]
-            if conflicts.size and self.traffic.held_lanes()[conflicts].any():
-                return True
+        if self.held_crossing_ahead(10) >= 0:
+            return True
         c, s = math.cos(self.ego.heading), math.sin(self.ego.heading)
         for xy in (self.traffic.xy, self.peds.xy):
             if len(xy) == 0:
