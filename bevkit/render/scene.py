@@ -786,14 +786,18 @@ class CameraRenderer:
                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_CONSTANT,
                                         borderValue=g.border_bgr)
+                def ground_layer(src, ppm, interp):
+                    """A texture-space layer at `ppm` px/m warped to the ground rows."""
+                    Sl = np.diag([ppm / g.px_per_m] * 2 + [1.0])
+                    Tg = np.array([[1.0, 0, 0], [0, 1.0, vg0], [0, 0, 1.0]])
+                    return cv2.warpPerspective(src, Sl @ tex0_from_img @ Tg,
+                                               (cd["W"], cd["H"] - vg0),
+                                               flags=interp | cv2.WARP_INVERSE_MAP,
+                                               borderMode=cv2.BORDER_CONSTANT)
+
                 lamp = None
                 if cm["T"] is not None and L.night > 0.05:
-                    Sl = np.diag([g.lamp_ppm / g.px_per_m] * 2 + [1.0])
-                    Tg = np.array([[1.0, 0, 0], [0, 1.0, vg0], [0, 0, 1.0]])
-                    lw = cv2.warpPerspective(g.lamp_map, Sl @ tex0_from_img @ Tg,
-                                             (cd["W"], cd["H"] - vg0),
-                                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                             borderMode=cv2.BORDER_CONSTANT)
+                    lw = ground_layer(g.lamp_map, g.lamp_ppm, cv2.INTER_LINEAR)
                     lamp = cv2.multiply(gv, lw, scale=1.6 * L.night / 255.0)
                     lamp = cv2.multiply(lamp, cm["T"], scale=1 / 255.0)
                 cv2.multiply(gv, cm["G"], dst=gv, scale=GAIN_SCALE / 255.0)
@@ -801,12 +805,7 @@ class CameraRenderer:
                 if lamp is not None:
                     cv2.add(gv, lamp, dst=gv)
                 if cm["R"] is not None:
-                    Sm = np.diag([g.mask_ppm / g.px_per_m] * 2 + [1.0])
-                    Tg = np.array([[1.0, 0, 0], [0, 1.0, vg0], [0, 0, 1.0]])
-                    mk = cv2.warpPerspective(g.road_mask, Sm @ tex0_from_img @ Tg,
-                                             (cd["W"], cd["H"] - vg0),
-                                             flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
-                                             borderMode=cv2.BORDER_CONSTANT)
+                    mk = ground_layer(g.road_mask, g.mask_ppm, cv2.INTER_NEAREST)
                     cv2.add(gv, cm["R"], dst=gv, mask=mk)
             imgs[cam.name] = img
             ts = time.perf_counter()
