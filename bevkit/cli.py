@@ -97,6 +97,52 @@ def cmd_train_ppo(args) -> int:
     return 0
 
 
+def _pos_weight(items) -> dict:
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise BevkitError(f"--pos-weight expects CLASS=NUMBER (e.g. lane=4), got '{item}'")
+    return out
+
+
+def cmd_train_supervised(args) -> int:
+    """`bevkit train simplebev|route|redlight`: the shared supervised loop of bevkit.train."""
+    import importlib
+    from bevkit.train.supervised import train
+    module = importlib.import_module(f"bevkit.train.{args.train_command}")
+    opts = {}
+    if args.train_command == "simplebev":
+        opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
+    task, cfg = module.task_and_config(
+        args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
+        batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
+        num_workers=args.workers)
+    summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=args.device)
+    print(json.dumps(summary))
+    return 0
+
+
+def _classes(text):
+    if not text:
+        return None
+    return [c.strip() for c in text.split(",") if c.strip()]
+
+
+def cmd_eval_supervised(args) -> int:
+    """`bevkit eval iou|route|redlight`: offline metrics of a trained run on a dataset split."""
+    import importlib
+    modules = {"iou": "segmentation", "route": "route", "redlight": "redlight"}
+    module = importlib.import_module(f"bevkit.eval.{modules[args.eval_command]}")
+    result = module.evaluate_command(args)
+    print(json.dumps(result, indent=2) if args.json else result["table"])
+    return 0
+
+
 def cmd_eval_drive(args) -> int:
     from bevkit.eval.drive import drive_command
     result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
@@ -153,8 +199,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=float, help="wall-time budget (default: the preset's)")
     p.set_defaults(func=cmd_train_ppo)
 
+    for name, what in (("simplebev", "the SimpleBEV multi-head BEV segmenter"),
+                       ("route", "the route-generation transformer"),
+                       ("redlight", "the red-light classifier")):
+        p = train.add_parser(name, help=f"train {what}; resumes from --out")
+        p.add_argument("--data", required=True, help="a bevkit dataset folder")
+        p.add_argument("--out", required=True, help="run folder (best.pt, last.pt, curve.png)")
+        p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+        if name == "simplebev":
+            p.add_argument("--classes", default="road,lane,vehicle,pedestrian",
+                           help="comma-separated BEV layers (default: the thesis' 4 classes)")
+            p.add_argument("--pos-weight", action="append", metavar="CLASS=W",
+                           help="override a class's BCE pos_weight, repeatable")
+        p.add_argument("--steps", type=int, help="optimiser steps (default: the preset's)")
+        p.add_argument("--minutes", type=float, help="wall budget across resumes")
+        p.add_argument("--batch-size", type=int)
+        p.add_argument("--lr", type=float, help="peak learning rate")
+        p.add_argument("--threads", type=int, help="torch CPU threads")
+        p.add_argument("--workers", type=int, help="DataLoader worker processes")
+        p.add_argument("--seed", type=int)
+        p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.set_defaults(func=cmd_train_supervised)
+
     ev = sub.add_parser("eval", help="evaluate").add_subparsers(dest="eval_command",
                                                                 required=True)
+    for name, what in (("iou", "per-class IoU of a SimpleBEV run"),
+                       ("route", "route IoU of a route-transformer run"),
+                       ("redlight", "accuracy/precision/recall/F1/AUROC of a red-light run")):
+        p = ev.add_parser(name, help=f"{what} on a dataset split")
+        p.add_argument("--ckpt", required=True, help="a run folder (or its best.json)")
+        p.add_argument("--data", required=True, help="a bevkit dataset folder")
+        p.add_argument("--split", default="val", choices=["train", "val", "all"])
+        p.add_argument("--frames", type=int, default=0,
+                       help="evaluate N evenly spaced frames (default 0: the whole split)")
+        p.add_argument("--batch-size", type=int, default=8)
+        p.add_argument("--examples", type=int, default=4, help="frames in the example PNG")
+        p.add_argument("--out", help="where the table and PNG go (default: the run folder)")
+        p.add_argument("--threads", type=int, default=2)
+        p.add_argument("--device", help="cpu, cuda ... (default: cuda if available)")
+        if name == "route":
+            p.add_argument("--masks-from", metavar="SIMPLEBEV_RUN",
+                           help="feed the route model SimpleBEV road/lane predictions")
+        p.add_argument("--json", action="store_true")
+        p.set_defaults(func=cmd_eval_supervised)
     p = ev.add_parser("drive", help="closed-loop DS/RC/IS of a frozen agent on a suite")
     p.add_argument("--agent", required=True, help="a shipped agent name or an agent folder")
     p.add_argument("--suite", default="endless-cpu", help="endless|routes[-cpu|-tiny]")

@@ -1,0 +1,421 @@
+"""The supervised training loop shared by the perception models (SimpleBEV, route, red light).
+
+One loop, three small *tasks* (`bevkit/train/simplebev.py`, `route.py`, `redlight.py`). A task
+says which dataset fields it reads, builds its model, turns a batch into inputs and targets,
+augments, computes the loss and accumulates the validation metric; the loop does the rest:
+
+- AdamW (or Adam) with a OneCycle (or constant) learning rate, gradient-norm clipping;
+- validation every ``val_every`` steps on a fixed, evenly spaced subset of the val split
+  (``val_frames``); the best checkpoint by the task's metric (mIoU, route IoU, F1) is kept;
+- resume: ``last.pt`` holds model, optimiser, scheduler, step, RNG states and the curve; the
+  sampler order is a pure function of (seed, epoch), so a resumed run skips exactly the batches
+  it had consumed and sees the same data in the same order;
+- a tqdm bar with loss and samples/s, ``curve.csv`` and ``curve.png``.
+
+Run folder (``--out``)::
+
+    train.json      the run: task, resolved task config, model config, dataset fingerprint, seed
+    best.pt         weights of the best validation step (``torch.load(weights_only=True)``)
+    best.json       its record: task, model config, model spec, metric, step, dataset fingerprint
+    last.pt         resume state (weights_only-loadable)
+    curve.csv/png   training loss and validation metric against step
+
+`load_run(folder)` returns ``(model, record)`` for evaluation and the closed loop.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bevkit import BevkitError, __version__
+
+RUN_FILES = ("train.json", "best.pt", "best.json", "last.pt", "curve.csv", "curve.png")
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Hyper-parameters common to the supervised trainers (one per task and preset)."""
+    preset: str = "cpu"
+    batch_size: int = 4
+    optimizer: str = "adamw"          # adamw | adam
+    lr: float = 2e-3                  # peak learning rate (OneCycle) or the constant rate
+    schedule: str = "onecycle"        # onecycle | constant
+    weight_decay: float = 1e-2
+    grad_clip: float = 5.0
+    max_steps: int = 2000             # optimiser steps (the OneCycle length)
+    max_minutes: float = 0.0          # wall budget across resumes; 0 = none
+    val_every: int = 250
+    val_frames: int = 300             # evenly spaced val frames used during training
+    augment: bool = True
+    num_workers: int = 0
+    threads: int = 2
+    seed: int = 0
+    options: dict = dataclasses.field(default_factory=dict)   # task-specific (classes, ...)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def dataset_fingerprint(meta: dict) -> str:
+    """Short hash of a dataset's shard hashes: names the exact data a model was trained on."""
+    h = hashlib.sha256()
+    for s in meta.get("shards", []):
+        h.update(str(s.get("sha256", s.get("path"))).encode())
+    return h.hexdigest()[:16]
+
+
+def git_revision() -> str:
+    from bevkit.agents import git_revision as rev
+    return rev()
+
+
+# -------------------------------------------------------------------------------------------------
+# the task interface
+# -------------------------------------------------------------------------------------------------
+class Task:
+    """What a perception model needs from the loop; see the three task modules."""
+    name = "task"
+    metric = "metric"                 # the validation figure the best checkpoint maximises
+
+    def __init__(self, preset: str, options: dict):
+        self.preset = preset
+        self.options = dict(options)
+
+    # data
+    def dataset_kwargs(self) -> dict:
+        raise NotImplementedError
+
+    def check_data(self, meta: dict) -> None:
+        """Raise a BevkitError if the dataset cannot serve this task."""
+
+    # model
+    def build_model(self) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def model_config(self, model) -> dict:
+        return model.cfg.to_dict()
+
+    def model_spec(self, model, meta: dict) -> dict:
+        raise NotImplementedError
+
+    # steps
+    def augment(self, batch: dict, rng: np.random.Generator) -> dict:
+        return batch
+
+    def forward(self, model, batch: dict) -> torch.Tensor:
+        raise NotImplementedError
+
+    def loss(self, out: torch.Tensor, batch: dict) -> torch.Tensor:
+        raise NotImplementedError
+
+    # validation: accumulate per batch, then reduce to a dict holding self.metric
+    def val_start(self):
+        raise NotImplementedError
+
+    def val_update(self, acc, out: torch.Tensor, batch: dict):
+        raise NotImplementedError
+
+    def val_result(self, acc) -> dict:
+        raise NotImplementedError
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v)
+            for k, v in batch.items()}
+
+
+def _loader(ds, batch_size, sampler, num_workers):
+    from torch.utils.data import DataLoader
+    return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+                      persistent_workers=False, drop_last=False)
+
+
+class _EpochSampler(torch.utils.data.Sampler):
+    """RowGroupShuffleSampler for one epoch, skipping the first ``skip`` indices (resume)."""
+
+    def __init__(self, base, epoch: int, skip: int = 0):
+        self.base, self.epoch, self.skip = base, epoch, skip
+
+    def __len__(self):
+        return max(0, len(self.base) - self.skip)
+
+    def __iter__(self):
+        self.base.set_epoch(self.epoch)
+        it = iter(self.base)
+        for _ in range(self.skip):
+            next(it)
+        yield from it
+
+
+def val_subset(n: int, k: int) -> list[int]:
+    """``k`` evenly spaced indices of ``range(n)`` (all of them when k <= 0 or k >= n)."""
+    if k <= 0 or k >= n:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
+
+
+@torch.no_grad()
+def run_validation(task: Task, model, ds, indices, batch_size: int, device, num_workers=0,
+                   keep=None) -> dict:
+    """The task's validation result over ``ds[indices]`` (model in eval mode, no grad).
+    ``keep(out, batch)`` is called per batch when given (evaluations collect examples)."""
+    from torch.utils.data import Subset
+    was_training = model.training
+    model.eval()
+    acc = task.val_start()
+    for batch in _loader(Subset(ds, indices), batch_size, None, num_workers):
+        batch = _to(batch, device)
+        out = task.forward(model, batch)
+        acc = task.val_update(acc, out, batch)
+        if keep is not None:
+            keep(out, batch)
+    model.train(was_training)
+    return task.val_result(acc)
+
+
+# -------------------------------------------------------------------------------------------------
+# the loop
+# -------------------------------------------------------------------------------------------------
+def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
+          progress: bool = True, device: str | None = None, stop_after: int | None = None) -> dict:
+    """Train (or resume) ``task`` on the dataset ``data`` into the run folder ``out``.
+    ``stop_after`` stops after that many optimiser steps in this call (tests of resume)."""
+    from tqdm import tqdm
+    from bevkit.data.dataset import BevDataset, RowGroupShuffleSampler, read_meta
+
+    data, out = Path(data), Path(out)
+    meta = read_meta(data)
+    task.check_data(meta)
+    fingerprint = dataset_fingerprint(meta)
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    torch.set_num_threads(max(1, cfg.threads))
+    kw = task.dataset_kwargs()
+    train_ds = BevDataset(data, "train", preset=cfg.preset, **kw)
+    val_ds = BevDataset(data, "val", preset=cfg.preset, **kw)
+    if len(train_ds) == 0:
+        raise BevkitError(f"{data}: the train split is empty; collect more episodes")
+    if len(val_ds) == 0:
+        raise BevkitError(f"{data}: the val split is empty; collect with --val-share > 0")
+    val_idx = val_subset(len(val_ds), cfg.val_frames)
+
+    torch.manual_seed(cfg.seed)
+    model = task.build_model().to(device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "adamw":
+        opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    elif cfg.optimizer == "adam":
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+    else:
+        raise BevkitError(f"unknown optimizer '{cfg.optimizer}' (adamw or adam)")
+    if cfg.schedule == "onecycle":
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.max_steps,
+                                                    pct_start=0.1)
+    elif cfg.schedule == "constant":
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    else:
+        raise BevkitError(f"unknown schedule '{cfg.schedule}' (onecycle or constant)")
+
+    run = {"task": task.name, "preset": cfg.preset, "train": cfg.to_dict(),
+           "model_config": task.model_config(model), "dataset": str(data),
+           "dataset_fingerprint": fingerprint, "seed": cfg.seed, "bevkit_version": __version__}
+    state = {"step": 0, "epoch": 0, "epoch_pos": 0, "elapsed_s": 0.0, "best": -math.inf,
+             "best_step": -1, "curve": [], "vals": [], "resumes": 0}
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    if last.exists():
+        try:
+            saved = torch.load(last, weights_only=True, map_location=device)
+        except Exception as e:  # noqa: BLE001
+            raise BevkitError(f"{last}: cannot read the resume checkpoint ({type(e).__name__}); "
+                              "delete it to start over") from None
+        prev = saved.get("run", {})
+        for key in ("task", "preset", "model_config", "dataset_fingerprint", "seed"):
+            if prev.get(key) != json.loads(json.dumps(run[key])):
+                raise BevkitError(
+                    f"{out} holds a {prev.get('task')} run with a different '{key}' "
+                    f"({prev.get(key)!r}); resume it with the same settings or choose another --out")
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        state.update(saved["state"])
+        state["resumes"] += 1
+        torch.set_rng_state(saved["torch_rng"])
+        if progress:
+            print(f"resuming {out} at step {state['step']}", flush=True)
+    (out / "train.json").write_text(json.dumps({**run, "git_revision": git_revision()},
+                                               indent=2, sort_keys=True))
+
+    base_sampler = RowGroupShuffleSampler(train_ds, shuffle=True, seed=cfg.seed)
+    budget_s = cfg.max_minutes * 60.0 if cfg.max_minutes > 0 else math.inf
+    t0, elapsed0 = time.perf_counter(), state["elapsed_s"]
+
+    def elapsed():
+        return elapsed0 + time.perf_counter() - t0
+
+    def save_last():
+        state["elapsed_s"] = elapsed()
+        tmp = out / "last.pt.tmp"
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "state": state, "run": run,
+                    "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(last)
+        write_curve(out, state, task.metric)
+
+    def validate():
+        res = run_validation(task, model, val_ds, val_idx, cfg.batch_size, device)
+        res = {"step": state["step"], **res}
+        state["vals"].append(res)
+        if res[task.metric] > state["best"]:
+            state["best"], state["best_step"] = float(res[task.metric]), state["step"]
+            save_best(out, model, {**run, "model_spec": task.model_spec(model, meta),
+                                   "step": state["step"], "metric": task.metric,
+                                   "value": float(res[task.metric]), "val": res,
+                                   "val_frames": len(val_idx), "git_revision": git_revision()})
+        return res
+
+    model.train()
+    bar = tqdm(total=cfg.max_steps, initial=state["step"], unit="step", disable=not progress,
+               desc=f"{task.name} {out.name}", dynamic_ncols=True)
+    stopped, steps_here, samples_here, t_loop = "max_steps", 0, 0, time.perf_counter()
+    loss_ema = None
+    while state["step"] < cfg.max_steps:
+        sampler = _EpochSampler(base_sampler, state["epoch"], state["epoch_pos"])
+        for batch in _loader(train_ds, cfg.batch_size, sampler, cfg.num_workers):
+            n = len(batch["frame"])
+            if cfg.augment:
+                batch = task.augment(batch, np.random.default_rng([cfg.seed, state["step"]]))
+            batch = _to(batch, device)
+            loss = task.loss(task.forward(model, batch), batch)
+            if not torch.isfinite(loss):
+                raise BevkitError(f"{task.name}: the loss became {loss.item()} at step "
+                                  f"{state['step']}; lower --lr")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            sched.step()
+            state["step"] += 1
+            state["epoch_pos"] += n
+            steps_here += 1
+            samples_here += n
+            lv = float(loss.item())
+            loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
+            state["curve"].append({"step": state["step"], "loss": lv,
+                                   "lr": float(sched.get_last_lr()[0])})
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_ema:.4f}", best=f"{max(state['best'], 0):.3f}",
+                            sps=f"{samples_here / (time.perf_counter() - t_loop):.1f}")
+            done = state["step"] >= cfg.max_steps
+            out_of_time = elapsed() >= budget_s
+            interrupt = stop_after is not None and steps_here >= stop_after
+            if state["step"] % cfg.val_every == 0 or done or out_of_time:
+                res = validate()
+                bar.write(f"step {state['step']}: val {task.metric} {res[task.metric]:.4f} "
+                          f"(best {state['best']:.4f} at {state['best_step']})")
+                save_last()
+            if done or out_of_time or interrupt:
+                stopped = "max_steps" if done else ("max_minutes" if out_of_time else "stop_after")
+                break
+        else:
+            state["epoch"] += 1
+            state["epoch_pos"] = 0
+            continue
+        break
+    bar.close()
+    save_last()
+    wall = time.perf_counter() - t_loop
+    return {"out": str(out), "task": task.name, "step": state["step"], "stopped": stopped,
+            "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
+            "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
+            "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds))}
+
+
+def save_best(out: Path, model, record: dict) -> None:
+    tmp = out / "best.pt.tmp"
+    torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, tmp)
+    tmp.replace(out / "best.pt")
+    (out / "best.json").write_text(json.dumps(record, indent=2, sort_keys=True, default=float))
+
+
+def write_curve(out: Path, state: dict, metric: str) -> None:
+    with open(out / "curve.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "loss", "lr", f"val_{metric}"])
+        vals = {v["step"]: v[metric] for v in state["vals"]}
+        for c in state["curve"]:
+            v = vals.get(c["step"])
+            w.writerow([c["step"], f"{c['loss']:.5f}", f"{c['lr']:.3g}",
+                        "" if v is None else f"{v:.4f}"])
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.5))
+    if state["curve"]:
+        s = np.array([c["step"] for c in state["curve"]])
+        loss = np.array([c["loss"] for c in state["curve"]])
+        a.plot(s, loss, color="tab:blue", alpha=0.25, lw=0.8)
+        k = max(1, min(50, len(loss) // 10))
+        a.plot(s[k - 1:], np.convolve(loss, np.ones(k) / k, "valid"), color="tab:blue",
+               label=f"mean of {k}")
+        a.set_yscale("log")
+        a.legend()
+    a.set_xlabel("step")
+    a.set_title("training loss")
+    if state["vals"]:
+        b.plot([v["step"] for v in state["vals"]], [v[metric] for v in state["vals"]], "o-")
+    b.set_xlabel("step")
+    b.set_title(f"validation {metric}")
+    fig.tight_layout()
+    fig.savefig(out / "curve.png", dpi=90)
+    plt.close(fig)
+
+
+# -------------------------------------------------------------------------------------------------
+# loading a trained run
+# -------------------------------------------------------------------------------------------------
+def read_record(run: str | Path, task: str | None = None) -> tuple[Path, dict]:
+    """(folder, best.json record) of a run folder (or of a best.json path), checking the task."""
+    p = Path(run)
+    folder = p.parent if p.name in RUN_FILES else p
+    rec_path = folder / "best.json"
+    if not rec_path.is_file():
+        hint = (" (training has not reached its first validation yet)"
+                if (folder / "train.json").exists() else "")
+        raise BevkitError(f"'{folder}' is not a trained bevkit model: no best.json{hint}")
+    try:
+        rec = json.loads(rec_path.read_text())
+    except ValueError as e:
+        raise BevkitError(f"{rec_path}: not valid JSON ({e})") from None
+    if task is not None and rec.get("task") != task:
+        raise BevkitError(f"'{folder}' holds a {rec.get('task')!r} model, not a {task!r} model")
+    return folder, rec
+
+
+def load_state(folder: Path) -> dict:
+    path = folder / "best.pt"
+    if not path.is_file():
+        raise BevkitError(f"{folder}: best.pt is missing")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001
+        raise BevkitError(f"{path}: truncated or corrupt checkpoint ({type(e).__name__}); "
+                          "retrain or restore it") from None
+
+
+def default_threads() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+__all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read_record",
+           "load_state", "dataset_fingerprint", "save_best", "write_curve"]
