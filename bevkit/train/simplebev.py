@@ -30,9 +30,11 @@ from bevkit.render.camera import CameraRig, default_rig
 from bevkit.train.supervised import Task, TrainConfig
 
 PRESETS = {
-    # 2 cores: ~1.1 s per step of 4 at 2 threads (grid 48) -> ~50 min
-    "cpu": TrainConfig(preset="cpu", batch_size=4, lr=3e-3, max_steps=2600, max_minutes=58,
-                       val_every=200, val_frames=240, threads=2),
+    # 2 cores: a step of 4 takes 0.56 s alone at 2 threads (grid 48) and ~1.3 s at 1 thread
+    # when two runs share the machine; 1800 steps (7,200 samples, 0.22 epoch of the 1 h
+    # dataset) then fit the 60-minute goal with the validations.
+    "cpu": TrainConfig(preset="cpu", batch_size=4, lr=3e-3, max_steps=1800, max_minutes=58,
+                       val_every=300, val_frames=240, threads=2),
     "paper": TrainConfig(preset="paper", batch_size=8, lr=5e-4, max_steps=25_000,
                          val_every=1000, val_frames=2000, num_workers=4, threads=8),
     "tiny": TrainConfig(preset="tiny", batch_size=2, lr=3e-3, max_steps=20, val_every=10,
