@@ -118,6 +118,8 @@ def cmd_train_supervised(args) -> int:
     opts = {}
     if args.train_command == "simplebev":
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
+    elif args.train_command == "redlight":
+        opts = {"data": args.data}      # to count the train split's positives
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
