@@ -125,9 +125,10 @@ def _cpu(**kw) -> SimpleBEVConfig:
     # voxel lifting and BEV decoder dominate, so the backbones are close; efficientnet_b0 is
     # faster than resnet18 at inference with 2.6x fewer parameters, trains as fast, and is the
     # paper backbone (one set of local pretrained weights serves both presets).
-    # Voxel grid 48 (0.8 m cells, decoded and upsampled to the 96 px output): a training step of
-    # batch 4 at 2 threads takes 0.56 s against 8-16 s at grid 96 (grid_sample's backward over
-    # 4x larger voxel volumes dominates), so a 2-core hour trains ~15x more samples.
+    # Voxel grid 48 (0.8 m cells, decoded and upsampled to the 96 px output): tools/
+    # bench_models.py at 1 thread, batch 4: a training step 981 ms against 2964 ms at grid 96,
+    # inference 75 against 189 ms per frame (the lifting and the 4x larger voxel volume
+    # dominate), so a 2-core hour trains 3x more samples.
     return SimpleBEVConfig(backbone="efficientnet_b0", image_width=160, image_height=80,
                            grid=48, feat_dim=64, bev_dim=64, out_size=96, **kw)
 
