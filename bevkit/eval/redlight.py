@@ -1,0 +1,190 @@
+"""`bevkit eval redlight`: classification metrics of a red-light run on a dataset split (SPEC 14).
+
+Scores every evaluated frame's front camera (at the model's input size), thresholds the
+probability at 0.5 and reports, from scikit-learn (`bevkit.models.redlight.metrics`): accuracy,
+balanced accuracy, precision, recall, F1, AUROC and the confusion matrix ``[[tn, fp], [fn, tp]]``
+(rows true 0/1, columns predicted 0/1) -- overall and per light style of the episode's town:
+*near-side* lights (Town01, Town02: the light stands beside the stop line, on the right of the
+approach) and *far-side* lights (Town03-06: across the junction). The style is the town
+layout's ``light_style`` (`bevkit.sim.layouts`), the town the episode's (`episodes.parquet`).
+Balanced accuracy is the mean of the recalls of both classes, so the red-light minority counts
+as much as the majority.
+
+Writes into ``--out`` (default: the run folder) ``redlight_<split>.json``, ``redlight_<split>.md``
+(the table) and ``redlight_<split>.png`` (front cameras with label and score: evenly spaced
+frames, then misclassified ones, false negatives and false positives).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from bevkit import BevkitError
+from bevkit.models import redlight as rl
+
+STYLES = ("near", "far")
+STYLE_TOWNS = {"near": "Town01, Town02", "far": "Town03-06"}
+
+
+def light_style(town: str) -> str:
+    """'near' or 'far': the light style of a town's layout (no town geometry is built)."""
+    from bevkit.sim.layouts import LAYOUTS
+    if town not in LAYOUTS:
+        raise BevkitError(f"unknown town '{town}' in the dataset")
+    return LAYOUTS[town]().light_style
+
+
+def per_style_metrics(labels, scores, styles, threshold: float = 0.5) -> dict:
+    """{"all": metrics, "near": metrics | None, "far": metrics | None} for per-frame labels,
+    scores and light styles ('near' / 'far'); a style without frames is None."""
+    y = np.asarray(labels).reshape(-1)
+    s = np.asarray(scores, np.float64).reshape(-1)
+    st = np.asarray(styles).reshape(-1)
+    if not (len(y) == len(s) == len(st)):
+        raise BevkitError(f"{len(y)} labels, {len(s)} scores and {len(st)} styles")
+    out = {"all": rl.metrics(y, s, threshold)}
+    for k in STYLES:
+        m = st == k
+        out[k] = rl.metrics(y[m], s[m], threshold) if m.any() else None
+    return out
+
+
+def table(result: dict) -> str:
+    f = (lambda v: "n/a" if v is None else f"{v:.3f}")
+    lines = [f"Red-light classifier, {result['split']} split ({result['frames']} frames), "
+             f"threshold {result['threshold']:.2f}",
+             "",
+             "| lights | frames | red-light frames | accuracy | balanced acc. | precision | "
+             "recall | F1 | AUROC | confusion [[tn, fp], [fn, tp]] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, name in (("all", "all"), ("near", f"near-side ({STYLE_TOWNS['near']})"),
+                      ("far", f"far-side ({STYLE_TOWNS['far']})")):
+        m = result["styles"][key]
+        if m is None:
+            lines.append(f"| {name} | 0 | | | | | | | | |")
+            continue
+        lines.append(f"| {name} | {m['n']} | {m['n_pos']} | {f(m['accuracy'])} | "
+                     f"{f(m['balanced_accuracy'])} | {f(m['precision'])} | {f(m['recall'])} | "
+                     f"{f(m['f1'])} | {f(m['auroc'])} | {m['confusion']} |")
+    tb = result.get("train_balance")
+    if tb:
+        lines += ["", f"Train split: {tb['frames']} frames, {tb['positives']} red-light "
+                  f"({100 * tb['positive_share']:.1f} %)."]
+    return "\n".join(lines) + "\n"
+
+
+def example_figure(rows, scale: int = 2) -> np.ndarray:
+    """rows: [(RGB uint8 (H, W, 3), label, score, caption)] -> BGR grid, two per row."""
+    tiles = []
+    for img, label, score, caption in rows:
+        t = cv2.resize(np.ascontiguousarray(img[:, :, ::-1]),
+                       (img.shape[1] * scale, img.shape[0] * scale),
+                       interpolation=cv2.INTER_NEAREST)
+        wrong = (score >= 0.5) != bool(label)
+        bar = np.full((20, t.shape[1], 3), (0, 0, 200) if wrong else (40, 140, 40), np.uint8)
+        cv2.putText(bar, f"{caption}  label {int(label)}  score {score:.2f}", (4, 14),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(np.concatenate([bar, t], 0))
+    blank = np.full_like(tiles[0], 255)
+    if len(tiles) % 2:
+        tiles.append(blank)
+    gap = np.full((tiles[0].shape[0], 4, 3), 255, np.uint8)
+    rows_img = [np.concatenate([tiles[i], gap, tiles[i + 1]], 1) for i in range(0, len(tiles), 2)]
+    sep = np.full((4, rows_img[0].shape[1], 3), 255, np.uint8)
+    return np.concatenate([x for r in rows_img for x in (r, sep)][:-1], 0)
+
+
+def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 8,
+             examples: int = 4, out=None, device=None, progress: bool = True) -> dict:
+    from tqdm import tqdm
+    from torch.utils.data import DataLoader, Subset
+    from bevkit.data.dataset import BevDataset, read_meta
+    from bevkit.train import redlight as T
+    from bevkit.train.supervised import read_record, val_subset
+
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    folder, _ = read_record(ckpt, "redlight")
+    meta = read_meta(Path(data))
+    model, rec = T.load(folder, meta, device=device)
+    cfg = model.cfg
+    ds = BevDataset(data, split, preset=rec["preset"], fields=("cameras", "red_light"),
+                    cameras=(T.CAMERA,), camera_size=(cfg.image_width, cfg.image_height),
+                    fast_decode=True)
+    if len(ds) == 0:
+        raise BevkitError(f"{data}: the {split} split is empty")
+    idx = val_subset(len(ds), frames)
+    style_of = {t: light_style(t) for t in set(ds.ep_town)}
+    towns = [ds.ep_town[ds.locate(i)[0]] for i in idx]
+    styles = np.array([style_of[t] for t in towns])
+    labels, scores = [], []
+    with torch.no_grad():
+        for batch in tqdm(DataLoader(Subset(ds, idx), batch_size=batch_size),
+                          desc=f"eval redlight {folder.name}", unit="batch",
+                          disable=not progress):
+            x = batch["cameras"][:, 0].to(device).float() / 255.0
+            scores.append(torch.sigmoid(model(x)).cpu().numpy())
+            labels.append(batch["red_light"].numpy())
+    y = (np.concatenate(labels) > 0.5).astype(int)
+    s = np.concatenate(scores).astype(np.float64)
+    per = per_style_metrics(y, s, styles)
+    balance = None
+    train_data = rec.get("dataset")
+    for root in (train_data, data):          # the train split of the training dataset
+        if root and (Path(root) / "episodes.parquet").exists():
+            try:
+                balance = T.class_balance(root, "train")
+                balance["dataset"] = str(root)
+            except Exception:  # noqa: BLE001  (a moved dataset only loses this line)
+                balance = None
+            break
+    result = {"ckpt": str(folder), "data": str(data), "split": split, "frames": len(idx),
+              "frames_in_split": len(ds), "threshold": 0.5, "styles": per,
+              "f1": per["all"]["f1"], "f1_near": (per["near"] or {}).get("f1"),
+              "f1_far": (per["far"] or {}).get("f1"),
+              "towns": {t: int(sum(1 for x in towns if x == t)) for t in sorted(set(towns))},
+              "style_of_town": style_of, "train_balance": balance,
+              "train_step": rec.get("step"), "dataset_fingerprint": rec.get("dataset_fingerprint"),
+              "model_spec": rec.get("model_spec")}
+    result["table"] = table(result)
+
+    out = Path(out) if out else folder
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"redlight_{split}"
+    if examples > 0:
+        pred = s >= 0.5
+        show = [int(k) for k in val_subset(len(idx), examples)]
+        fn = [int(k) for k in np.flatnonzero((y == 1) & ~pred) if k not in show]
+        fp = [int(k) for k in np.flatnonzero((y == 0) & pred) if k not in show]
+        pos = [int(k) for k in np.flatnonzero(y == 1) if k not in show]
+        k_wrong = max(1, examples // 2)
+        picks = show + fn[:k_wrong] + fp[:k_wrong]
+        if not fn and not fp and pos:          # all right: show a red-light frame instead
+            picks.append(pos[len(pos) // 2])
+        rows = []
+        for k in picks:
+            item = ds[idx[k]]
+            e, fr = ds.locate(idx[k])
+            kind = "FN" if k in fn else ("FP" if k in fp else "")
+            cap = f"{kind} {ds.ep_town[e]} ep {int(ds.ep_id[e])} f {fr}".strip()
+            rows.append((item["cameras"][0].permute(1, 2, 0).numpy(), y[k], float(s[k]), cap))
+        scale = max(1, 320 // cfg.image_width)
+        cv2.imwrite(str(out / f"{stem}.png"), example_figure(rows, scale))
+    (out / f"{stem}.json").write_text(json.dumps(
+        {k: v for k, v in result.items() if k != "table"}, indent=2))
+    (out / f"{stem}.md").write_text(result["table"])
+    return result
+
+
+def evaluate_command(args) -> dict:
+    torch.set_num_threads(max(1, args.threads))
+    return evaluate(args.ckpt, args.data, args.split, args.frames, args.batch_size,
+                    args.examples, args.out, args.device)
+
+
+__all__ = ["evaluate", "evaluate_command", "per_style_metrics", "light_style", "table",
+           "example_figure", "STYLES"]
