@@ -179,3 +179,56 @@ def test_agent_trained_with_one_pipeline_is_refused_with_another(tmp_path):
         load_agent(str(tmp_path / "a"), obs="no_road_lane")
     with pytest.raises(BevkitError, match="no agent"):
         load_agent(str(tmp_path / "missing"))
+
+
+# -------------------------------------------------------------------------------------------------
+# imitation warm start (DAgger on the autopilot)
+# -------------------------------------------------------------------------------------------------
+def test_env_expert_action_is_the_autopilots_and_drives():
+    from bevkit.data.autopilot import Autopilot
+    from bevkit.env.roach_env import RoachEnv
+    env = RoachEnv(preset="tiny", towns=["Town01"], expert=True)
+    o, info = env.reset(seed=3)
+    c = Autopilot(env.world.cfg)(env.world)
+    np.testing.assert_allclose(info["expert_action"], [c.throttle - c.brake, c.steer], atol=1e-6)
+    start = info["route_completed_m"]
+    for _ in range(100):                  # following the label drives the route, no termination
+        o, r, term, trunc, info = env.step(info["expert_action"])
+        assert not term and not trunc
+    assert info["route_completed_m"] - start > 20.0
+    assert "expert_action" not in RoachEnv(preset="tiny", towns=["Town01"]).reset(seed=3)[1]
+
+
+class ExpertToyTask(ToyTask):
+    """ToyTask with the optimal action as the expert's label in the info."""
+
+    def reset(self, *, seed=None, options=None):
+        o, info = super().reset(seed=seed, options=options)
+        return o, {**info, "expert_action": np.array([self.target, 0.0], np.float32)}
+
+    def step(self, action):
+        o, r, term, trunc, info = super().step(action)
+        return o, r, term, trunc, {**info, "expert_action": np.array([self.target, 0.0],
+                                                                      np.float32)}
+
+
+def test_imitation_warm_start_learns_the_experts_action():
+    from bevkit.train.ppo import imitation_warmstart, make_vector_env
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    ppo = get_ppo_config("tiny", n_envs=4, bc_steps=512, bc_rounds=2, bc_epochs=8,
+                         bc_lr=2e-3, batch_size=64)
+    envs = make_vector_env(ppo, "privileged", "tiny", seed=0, env_fn=ExpertToyTask)
+    policy = RoachPolicy(15, 48, 6)
+    o, infos = envs.reset(seed=[1, 2, 3, 4])
+    o, infos, stats = imitation_warmstart(policy, envs, o, infos, ppo, seed=0, progress=False)
+    envs.close()
+    assert stats["env_steps"] == 512 and [r["expert_share"] for r in stats["rounds"]] == [1, .5]
+    assert stats["rounds"][-1]["value_loss"] < 40.0          # returns of 16 steps, up to ~16
+    for target, level in ((0.6, 255), (-0.6, 0)):
+        bev = torch.full((1, 15, 48, 48), level, dtype=torch.uint8)
+        meas = torch.zeros(1, 6)
+        meas[0, 0] = 1.0 if target > 0 else -1.0
+        a, _, _ = policy.act(bev, meas, deterministic=True)
+        assert abs(float(a[0, 0]) - target) < 0.15, (target, a)
+        assert abs(float(a[0, 1])) < 0.15

@@ -229,8 +229,12 @@ class RoachEnv(gym.Env):
     def __init__(self, preset: str = "cpu", obs: str = "privileged", towns=None,
                  training: bool = True, route_mode: str = "endless", max_steps: int | None = None,
                  overrides: list[str] | None = None, cfg: Config | None = None,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, expert: bool = False):
         self.cfg = cfg or get_config(preset, overrides)
+        # expert=True: info["expert_action"] holds the autopilot's action for the returned
+        # observation (the label of the imitation warm start, `bevkit.train.ppo`)
+        self.expert = bool(expert)
+        self._pilot = None
         self.preset = self.cfg.preset
         self.pipeline = Pipeline(obs)
         self.pipeline.check_available()
@@ -292,6 +296,9 @@ class RoachEnv(gym.Env):
         self.prev_steer = 0.0
         self.prev_abs_lat = abs(route_frame(self.world)[1])
         self.history.reset()
+        if self.expert:
+            from bevkit.data.autopilot import Autopilot
+            self._pilot = Autopilot(cfg)
         obs = self._observe()
         return obs, self._info([], "", {})
 
@@ -367,6 +374,9 @@ class RoachEnv(gym.Env):
             info["events"] = events
         if terms:
             info.update({k: float(v) for k, v in terms.items()})
+        if self.expert:
+            c = self._pilot(w)
+            info["expert_action"] = np.array([c.throttle - c.brake, c.steer], np.float32)
         return info
 
 

@@ -60,8 +60,9 @@ def conv_strides(size: int) -> tuple[int, ...]:
 
 
 def beta_mode(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
-    """Mode of Beta(alpha, beta) for alpha, beta > 1."""
-    return (alpha - 1) / (alpha + beta - 2)
+    """Mode of Beta(alpha, beta) for alpha, beta >= 1; 0.5 where both are 1 (uniform)."""
+    den = alpha + beta - 2
+    return torch.where(den > 1e-6, (alpha - 1) / den.clamp(min=1e-6), torch.full_like(den, 0.5))
 
 
 class RoachPolicy(nn.Module):

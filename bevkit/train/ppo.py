@@ -22,6 +22,22 @@ Truncations (none in training: no time limit) are treated as terminations.
 Hyper-parameters: one dataclass per preset (`PRESETS`): ``paper`` = ROACH, ``cpu`` = tuned to
 finish on 2 cores within ``max_minutes``, ``tiny`` = a few updates for tests.
 
+Imitation warm start (``bc_steps > 0``, the cpu preset; not in ROACH, which trains 10 M steps
+from scratch): before PPO, ``bc_rounds`` rounds of DAgger. Round r drives the vector env for
+``bc_steps / bc_rounds`` steps, executing per step the autopilot's action with probability
+``bc_beta ** r`` (round 0: the expert only) and the policy's sample otherwise; every visited
+state is labelled with the autopilot's action (``RoachEnv(expert=True)`` puts it in the info),
+and after each round the policy is fitted to all labels so far for ``bc_epochs`` passes:
+KL(target || policy) per action dimension, where the target is the Beta whose mode is the
+expert's x = (a + 1) / 2 (clamped to [0.01, 0.99]) and whose concentration alpha + beta is
+``bc_concentration``, plus the value loss on the rounds' discounted returns, so PPO starts from a
+driver and a critic. Why not the plain log-likelihood of x: with deterministic labels its optimum
+is an infinitely peaked Beta, and on the way one concentration is driven into softplus's flat
+region (alpha or beta stuck at 1, where the mode sits at an end of the range); the KL to a
+fixed-width target has its optimum at the target and keeps both above 1. ``bc_coef > 0`` keeps
+that KL in the PPO loss. The warm start's environment
+steps and time count in the run's budget and are reported (``state["bc"]``).
+
 Output folder (``--out``): ``last.pt`` (resume state: policy, optimiser, counters, curve; torch
 ``weights_only``-loadable), ``agent/`` (the frozen-agent format of `bevkit.agents`), ``curve.csv``,
 ``curve.png``, ``train.json`` (the run's config). Running again with the same --out resumes from
@@ -82,6 +98,14 @@ class PPOConfig:
     eval_steps: int = 600
     towns: tuple = ()                 # () = all six
     env_overrides: tuple = ()         # simulator config overrides for training
+    # imitation warm start (DAgger on the autopilot), 0 steps = none (ROACH has none)
+    bc_steps: int = 0                 # environment steps over all DAgger rounds
+    bc_rounds: int = 3                # round r executes the expert's action with prob bc_beta^r
+    bc_beta: float = 0.5
+    bc_epochs: int = 4                # passes over the aggregated data after each round
+    bc_lr: float = 5e-4
+    bc_concentration: float = 20.0    # alpha + beta of the Beta target around the expert's x
+    bc_coef: float = 0.0              # weight of the expert log-likelihood during PPO
 
 
 PRESETS = {
@@ -184,7 +208,8 @@ def make_vector_env(ppo: PPOConfig, obs: str, env_preset: str, seed: int, env_fn
         if env_fn is not None:
             return env_fn()
         return RoachEnv(preset=env_preset, obs=obs, towns=list(ppo.towns) or None,
-                        training=True, overrides=list(ppo.env_overrides))
+                        training=True, overrides=list(ppo.env_overrides),
+                        expert=ppo.bc_steps > 0 or ppo.bc_coef > 0)
     fns = [thunk] * ppo.n_envs
     if ppo.vector == "async":
         return gym.vector.AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP,
@@ -230,6 +255,99 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
         res.append(score_episode(events, info["route_completed_m"], nominal, info["driven_m"],
                                  info["outside_m"]))
     return {k: float(np.mean([r[k] for r in res])) for k in ("DS", "RC", "IS")}
+
+
+def expert_x(infos: dict, n: int) -> torch.Tensor:
+    """The autopilot's action of each env's current observation as a Beta sample x in
+    [0.01, 0.99] (the imitation label)."""
+    a = infos.get("expert_action")
+    if a is None:
+        raise BevkitError("the environment gives no expert_action; build it with expert=True")
+    a = torch.as_tensor(np.asarray(a, np.float32).reshape(n, 2))
+    return ((a + 1.0) / 2.0).clamp(0.01, 0.99)
+
+
+def imitation_loss(dist: Beta, x: torch.Tensor, concentration: float) -> torch.Tensor:
+    """Mean over the batch of sum over action dims of KL(Beta target || policy), the target
+    having mode ``x`` and alpha + beta = ``concentration`` (> 2)."""
+    k = concentration - 2.0
+    target = Beta(1.0 + x * k, 1.0 + (1.0 - x) * k)
+    return kl_divergence(target, dist).sum(-1).mean()
+
+
+def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progress=True):
+    """DAgger on the autopilot (see the module docstring). Returns (obs, infos, stats)."""
+    from tqdm import tqdm
+    N = ppo.n_envs
+    per_round = max(N, ppo.bc_steps // max(1, ppo.bc_rounds)) // N          # steps per env
+    total = per_round * N * ppo.bc_rounds
+    bev0 = torch.as_tensor(o["bev"])
+    D_bev = torch.zeros((total,) + bev0.shape[1:], dtype=torch.uint8)
+    D_meas = torch.zeros((total, o["measurements"].shape[1]))
+    D_x = torch.zeros((total, 2))
+    D_ret = torch.zeros(total)
+    opt = torch.optim.Adam(policy.parameters(), lr=ppo.bc_lr, eps=ppo.adam_eps)
+    rng = np.random.default_rng([seed, 77])
+    n, stats = 0, {"rounds": [], "env_steps": 0}
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, unit="step", desc="imitation warm start", disable=not progress,
+               dynamic_ncols=True)
+    for r in range(ppo.bc_rounds):
+        beta = ppo.bc_beta ** r
+        rew = torch.zeros((per_round, N))
+        done = torch.zeros((per_round, N))
+        start = n
+        policy.eval()
+        for t in range(per_round):
+            bev = torch.as_tensor(o["bev"])
+            meas = torch.as_tensor(o["measurements"], dtype=torch.float32)
+            x_exp = expert_x(infos, N)
+            with torch.no_grad():
+                x_pol = policy.dist(bev, meas)[0].sample().clamp(1e-4, 1 - 1e-4)
+            use_expert = torch.from_numpy(rng.random(N) < beta)
+            x = torch.where(use_expert[:, None], x_exp, x_pol)
+            D_bev[n:n + N], D_meas[n:n + N], D_x[n:n + N] = bev, meas, x_exp
+            n += N
+            o, rwd, term, trunc, infos = envs.step((2 * x - 1).numpy())
+            rew[t] = torch.as_tensor(rwd, dtype=torch.float32)
+            done[t] = torch.as_tensor(np.logical_or(term, trunc), dtype=torch.float32)
+            bar.update(N)
+        # discounted returns of this round (0 after its last step): the critic's warm start
+        g = torch.zeros(N)
+        ret = torch.zeros((per_round, N))
+        for t in reversed(range(per_round)):
+            g = rew[t] + ppo.gamma * (1.0 - done[t]) * g
+            ret[t] = g
+        D_ret[start:n] = ret.reshape(-1)
+        # fit the policy to every label so far
+        policy.train()
+        losses = []
+        for _ in range(ppo.bc_epochs):
+            perm = torch.randperm(n)
+            for s0 in range(0, n, ppo.batch_size):
+                mb = perm[s0:s0 + ppo.batch_size]
+                dist, value = policy.dist(D_bev[mb], D_meas[mb])
+                nll = imitation_loss(dist, D_x[mb], ppo.bc_concentration)
+                v_loss = 0.5 * ((value - D_ret[mb]) ** 2).mean()
+                loss = nll + ppo.vf_coef * v_loss
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), ppo.max_grad_norm)
+                opt.step()
+                losses.append((nll.item(), v_loss.item()))
+        k = max(1, len(losses) // ppo.bc_epochs)
+        rs = {"round": r, "expert_share": beta, "samples": n,
+              "kl": float(np.mean([a for a, _ in losses[-k:]])),
+              "value_loss": float(np.mean([b for _, b in losses[-k:]])),
+              "episode_ends": int(done.sum()), "mean_reward": float(rew.mean())}
+        stats["rounds"].append(rs)
+        bar.write(f"DAgger round {r}: expert share {beta:.2f}, {n} labels, KL "
+                  f"{rs['kl']:.3f}, value loss {rs['value_loss']:.3f}, reward/step "
+                  f"{rs['mean_reward']:.3f}, {rs['episode_ends']} episode ends")
+    bar.close()
+    stats["env_steps"] = n
+    stats["seconds"] = time.perf_counter() - t0
+    return o, infos, stats
 
 
 # ---------------------------------------------------------------------------------------------
@@ -302,8 +420,22 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     buf_done = torch.zeros((T, N))
     buf_val = torch.zeros((T, N))
     buf_reason = np.zeros((T, N), np.int64)
+    buf_expert = torch.zeros((T, N, 2))            # autopilot labels (bc_coef > 0 only)
 
-    o, _ = envs.reset(seed=[seed * 10_000 + state["resumes"] * 1000 + i for i in range(N)])
+    o, infos = envs.reset(seed=[seed * 10_000 + state["resumes"] * 1000 + i for i in range(N)])
+    t_bc = time.perf_counter()
+    if ppo.bc_steps > 0 and not state.get("bc"):
+        o, infos, state["bc"] = imitation_warmstart(policy, envs, o, infos, ppo, seed, progress)
+        if ppo.eval_every:
+            policy.eval()
+            ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
+                                 towns=ppo.towns)
+            ev["step"] = 0
+            ev["after"] = "imitation warm start"
+            state["evals"].append(ev)
+            print(f"after the warm start: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
+                  f"IS {ev['IS']:.3f}", flush=True)
+        state["elapsed_s"] += time.perf_counter() - t_bc      # the warm start counts
     ep_ret = np.zeros(N)
     ep_len = np.zeros(N, np.int64)
     recent: list[float] = [c["ep_return"] for c in state["curve"][-20:]]
@@ -342,6 +474,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                 x = dist.sample().clamp(1e-4, 1 - 1e-4)
                 logp = log_prob_x(dist, x)
             buf_bev[t], buf_meas[t], buf_x[t], buf_logp[t], buf_val[t] = bev, meas, x, logp, value
+            if ppo.bc_coef > 0:
+                buf_expert[t] = expert_x(infos, N)
             t0 = time.perf_counter()
             o, r, term, trunc, infos = envs.step((2 * x - 1).numpy())
             env_time += time.perf_counter() - t0
@@ -373,6 +507,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                                                    ppo.explore_steps)
         f = lambda a: a.reshape((batch,) + a.shape[2:])  # noqa: E731
         b_bev, b_meas, b_x, b_logp = f(buf_bev), f(buf_meas), f(buf_x), f(buf_logp)
+        b_expert = f(buf_expert)
         b_adv, b_ret = f(adv), f(ret)
         b_adv = (b_adv - b_adv.mean()) / (b_adv.std() + 1e-8)
         b_acc = torch.as_tensor(acc_code.reshape(-1))
@@ -398,6 +533,9 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                 ent = dist.entropy().sum(-1).mean()
                 exp_loss = exploration_loss(dist, b_acc[mb], b_steer[mb])
                 loss = pg - ppo.ent_coef * ent + ppo.vf_coef * v_loss + ppo.explore_coef * exp_loss
+                if ppo.bc_coef > 0:
+                    loss = loss + ppo.bc_coef * imitation_loss(dist, b_expert[mb],
+                                                               ppo.bc_concentration)
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), ppo.max_grad_norm)
