@@ -214,3 +214,15 @@ def test_cli_refuses_bad_training_input(dataset, tmp_path, capsys):
                  "--preset", "tiny", "--pos-weight", "lane:4"]) == 2
     assert "CLASS=NUMBER" in capsys.readouterr().err
     assert not (tmp_path / "r" / "last.pt").exists()
+
+
+def test_one_cycle_schedule_shape():
+    from bevkit.train.supervised import one_cycle
+    assert one_cycle(0.0, 0.1) == pytest.approx(0.1 / 25)         # torch's div_factor
+    assert one_cycle(0.1, 0.1) == pytest.approx(0.1)               # peak after the warm-up
+    assert one_cycle(0.55, 0.1) == pytest.approx((0.1 + 0.1 / 25 / 1e4) / 2)   # cosine midpoint
+    assert one_cycle(1.0, 0.1) == pytest.approx(0.1 / 25 / 1e4)    # final_div_factor
+    assert one_cycle(2.0, 0.1) == one_cycle(1.0, 0.1)
+    up = [one_cycle(p, 0.1) for p in np.linspace(0, 0.1, 11)]
+    down = [one_cycle(p, 0.1) for p in np.linspace(0.1, 1, 11)]
+    assert np.all(np.diff(up) > 0) and np.all(np.diff(down) < 0)

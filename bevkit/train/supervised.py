@@ -4,10 +4,13 @@ One loop, three small *tasks* (`bevkit/train/simplebev.py`, `route.py`, `redligh
 says which dataset fields it reads, builds its model, turns a batch into inputs and targets,
 augments, computes the loss and accumulates the validation metric; the loop does the rest:
 
-- AdamW (or Adam) with a OneCycle (or constant) learning rate, gradient-norm clipping;
+- AdamW (or Adam) with a OneCycle (or constant) learning rate, gradient-norm clipping. The
+  OneCycle position is ``max(step / max_steps, elapsed / max_minutes)``: on a machine slower
+  than planned the schedule still warms up and anneals completely within the wall budget
+  (training stops at the budget with a cooled-down model, not mid-cycle at a high rate);
 - validation every ``val_every`` steps on a fixed, evenly spaced subset of the val split
   (``val_frames``); the best checkpoint by the task's metric (mIoU, route IoU, F1) is kept;
-- resume: ``last.pt`` holds model, optimiser, scheduler, step, RNG states and the curve; the
+- resume: ``last.pt`` holds model, optimiser, step, elapsed time, RNG states and the curve; the
   sampler order is a pure function of (seed, epoch), so a resumed run skips exactly the batches
   it had consumed and sees the same data in the same order;
 - a tqdm bar with loss and samples/s, ``curve.csv`` and ``curve.png``.
@@ -217,12 +220,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         opt = torch.optim.Adam(params, lr=cfg.lr)
     else:
         raise BevkitError(f"unknown optimizer '{cfg.optimizer}' (adamw or adam)")
-    if cfg.schedule == "onecycle":
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.max_steps,
-                                                    pct_start=0.1)
-    elif cfg.schedule == "constant":
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
-    else:
+    if cfg.schedule not in ("onecycle", "constant"):
         raise BevkitError(f"unknown schedule '{cfg.schedule}' (onecycle or constant)")
 
     run = {"task": task.name, "preset": cfg.preset, "train": cfg.to_dict(),
@@ -246,7 +244,6 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
                     f"({prev.get(key)!r}); resume it with the same settings or choose another --out")
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optimizer"])
-        sched.load_state_dict(saved["scheduler"])
         state.update(saved["state"])
         state["resumes"] += 1
         torch.set_rng_state(saved["torch_rng"])
@@ -266,7 +263,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         state["elapsed_s"] = elapsed()
         tmp = out / "last.pt.tmp"
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "state": state, "run": run,
+                    "state": state, "run": run,
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(last)
         write_curve(out, state, task.metric)
@@ -288,13 +285,19 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
                desc=f"{task.name} {out.name}", dynamic_ncols=True)
     stopped, steps_here, samples_here, t_loop = "max_steps", 0, 0, time.perf_counter()
     loss_ema = None
-    while state["step"] < cfg.max_steps:
+    def progress():
+        return max(state["step"] / cfg.max_steps, elapsed() / budget_s)
+
+    while progress() < 1.0:
         sampler = _EpochSampler(base_sampler, state["epoch"], state["epoch_pos"])
         for batch in _loader(train_ds, cfg.batch_size, sampler, cfg.num_workers):
             n = len(batch["frame"])
             if cfg.augment:
                 batch = task.augment(batch, np.random.default_rng([cfg.seed, state["step"]]))
             batch = _to(batch, device)
+            lr = (one_cycle(progress(), cfg.lr) if cfg.schedule == "onecycle" else cfg.lr)
+            for g in opt.param_groups:
+                g["lr"] = lr
             loss = task.loss(task.forward(model, batch), batch)
             if not torch.isfinite(loss):
                 raise BevkitError(f"{task.name}: the loss became {loss.item()} at step "
@@ -304,7 +307,6 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
-            sched.step()
             state["step"] += 1
             state["epoch_pos"] += n
             steps_here += 1
@@ -312,7 +314,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             lv = float(loss.item())
             loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
             state["curve"].append({"step": state["step"], "loss": lv,
-                                   "lr": float(sched.get_last_lr()[0])})
+                                   "lr": lr})
             bar.update(1)
             bar.set_postfix(loss=f"{loss_ema:.4f}", best=f"{max(state['best'], 0):.3f}",
                             sps=f"{samples_here / (time.perf_counter() - t_loop):.1f}")
@@ -339,6 +341,17 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
             "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
             "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds))}
+
+
+def one_cycle(progress: float, peak: float, pct_start: float = 0.1, div: float = 25.0,
+              final_div: float = 1e4) -> float:
+    """The learning rate of PyTorch's cosine OneCycleLR at ``progress`` in [0, 1]."""
+    p = min(max(float(progress), 0.0), 1.0)
+    start, end = peak / div, peak / div / final_div
+    if p < pct_start:
+        return start + (peak - start) * (1 - math.cos(math.pi * p / pct_start)) / 2
+    q = (p - pct_start) / (1 - pct_start)
+    return end + (peak - end) * (1 + math.cos(math.pi * q)) / 2
 
 
 def save_best(out: Path, model, record: dict) -> None:
