@@ -145,6 +145,13 @@ def cmd_eval_supervised(args) -> int:
     return 0
 
 
+def cmd_report(args) -> int:
+    from bevkit.report.study import write_report
+    text = write_report(Path(args.out), args.preset)
+    print(text if args.print else f"wrote {Path(args.out) / 'README.md'}")
+    return 0
+
+
 def cmd_eval_drive(args) -> int:
     from bevkit.eval.drive import drive_command
     result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
@@ -295,6 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_dataset)
+
+    p = sub.add_parser("report", help="assemble the thesis tables from the result files "
+                       "under --out into --out/README.md")
+    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+    p.add_argument("--out", default="reports/cpu", help="the study's results folder")
+    p.add_argument("--print", action="store_true", help="also print the report")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("quickstart", help="the main job at a small default; writes a report")
     p.add_argument("--out", default="reports/quickstart")

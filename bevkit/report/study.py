@@ -1,0 +1,257 @@
+"""`bevkit report`: the thesis' Tables 4.1-4.6 beside bevkit's numbers (SPEC 14).
+
+The report reads result files that the other commands wrote into one folder (``--out``, e.g.
+``reports/cpu``) and writes ``README.md`` there. Nothing is computed twice and nothing is made
+up: a table row without results says "not run".
+
+Layout of the results folder::
+
+    simplebev-4c/iou_val.json      bevkit eval iou (4 classes)          -> Table 4.1
+    simplebev-2c/iou_val.json      bevkit eval iou (2 classes)          -> Table 4.2
+    route/route_val.json           bevkit eval route                    -> route IoU
+    redlight/redlight_val.json     bevkit eval redlight                 -> red-light metrics
+    drive/EXPERIMENT/*.json        bevkit eval drive --json, one file per agent (seed)
+    dataset.json                   bevkit dataset info --json (optional)
+    bench_models.json              python tools/bench_models.py --json (optional)
+
+Closed-loop rows are ``mean +- std`` over the agents (seeds) of an experiment, the std being the
+sample standard deviation over agents (ddof = 1; none with one agent), each agent's score being
+its mean over the suite's episodes -- the thesis' convention.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from bevkit import BevkitError
+
+# SPEC 14: the thesis' reference numbers
+THESIS_41 = {"pedestrian": 0.013, "vehicle": 0.403, "lane": 0.132, "road": 0.788}
+THESIS_42 = {"lane": 0.756, "road": 0.924}
+# experiment folder -> (row label, thesis (DS, RC, IS) as (mean, std) or mean only, table)
+EXPERIMENTS = {
+    "privileged": ("privileged expert", ((0.778, 0.192), (0.927, 0.159), (0.785, 0.089)),
+                   ("4.3", "4.4", "4.6")),
+    "pred_road_lane": ("predicted roads and lanes (no fine-tuning)",
+                       ((0.729, 0.196), (0.844, 0.228), (0.813, 0.011)), ("4.3",)),
+    "no_road_lane": ("privileged without roads or lanes",
+                     ((0.868, 0.119), (1.109, 0.126), (0.768, 0.070)), ("4.4",)),
+    "target_heatmap": ("target heatmap instead of the route",
+                       ((0.018, 0.012), (0.027, 0.011), (0.858, 0.041)), ("4.4",)),
+    "pred_route": ("predicted route (trained 2x longer)",
+                   ((0.484, None), (0.574, None), (0.883, None)), ("4.5",)),
+    "gt_tl_binary": ("ground-truth binary light channel",
+                     ((0.747, 0.073), (0.908, 0.034), (0.791, 0.069)), ("4.6",)),
+    "pred_tl_binary": ("predicted binary light channel",
+                       ((0.659, 0.141), (0.779, 0.093), (0.892, 0.071)), ("4.6",)),
+    "tl_flag_measurement": ("binary light flag in the measurement vector",
+                            ((0.05, None), None, None), ("4.6",)),
+}
+TABLE_TITLES = {
+    "4.3": "Table 4.3: frozen privileged agents with predicted roads and lanes",
+    "4.4": "Table 4.4: agents trained without roads and lanes, or with the target heatmap",
+    "4.5": "Table 4.5: an agent trained with the predicted route",
+    "4.6": "Table 4.6: traffic-light representations",
+}
+
+
+def _read(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except ValueError as e:
+        raise BevkitError(f"{path}: not valid JSON ({e}); rerun the command that wrote it") from None
+
+
+def mean_std(values):
+    """(mean, sample std over the values or None for one value); (None, None) for none."""
+    v = [float(x) for x in values]
+    if not v:
+        return None, None
+    m = sum(v) / len(v)
+    if len(v) < 2:
+        return m, None
+    return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
+
+
+def fmt(m, s=None, digits=3) -> str:
+    if m is None:
+        return "not run"
+    return f"{m:.{digits}f}" if s is None else f"{m:.{digits}f} +- {s:.{digits}f}"
+
+
+def _thesis(cell) -> str:
+    if cell is None:
+        return "-"
+    m, s = cell
+    if m == 0.05 and s is None:
+        return "< 0.05"
+    return fmt(m, s)
+
+
+def drive_results(root: Path) -> dict:
+    """experiment -> list of per-agent suite results (sorted by agent name)."""
+    out = {}
+    d = root / "drive"
+    if not d.is_dir():
+        return out
+    for exp in sorted(p for p in d.iterdir() if p.is_dir()):
+        rows = [_read(f) for f in sorted(exp.glob("*.json"))]
+        rows = [r for r in rows if r and "mean" in r]
+        if rows:
+            out[exp.name] = sorted(rows, key=lambda r: r.get("agent", ""))
+    return out
+
+
+def iou_table(res: dict | None, thesis: dict, title: str) -> str:
+    lines = [f"### {title}", ""]
+    if res is None:
+        return "\n".join(lines + ["not run", ""])
+    lines += [f"{res['frames']} {res['split']} frames, IoU summed over the split at "
+              "threshold 0.5 (best threshold in 0.35-0.65 beside it)", "",
+              "| class | thesis | bevkit | best threshold | IoU at best |", "|---|---|---|---|---|"]
+    for c in thesis:
+        r = res["classes"].get(c)
+        if r is None:
+            lines.append(f"| {c} | {thesis[c]:.3f} | not run | | |")
+            continue
+        lines.append(f"| {c} | {thesis[c]:.3f} | {fmt(r['iou'])} | {r['best_threshold']:.2f} | "
+                     f"{fmt(r['best_iou'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def drive_table(table: str, drive: dict) -> str:
+    lines = [f"### {TABLE_TITLES[table]}", "",
+             "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | agents (seeds) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for exp, (label, thesis, tables) in EXPERIMENTS.items():
+        if table not in tables:
+            continue
+        th = list(thesis) + [None] * (3 - len(thesis))
+        rows = drive.get(exp, [])
+        cells = [fmt(*mean_std([r["mean"][k] for r in rows])) for k in ("DS", "RC", "IS")]
+        names = ", ".join(r.get("agent", "?") for r in rows) or "-"
+        lines.append(f"| {label} | {_thesis(th[0])} | {_thesis(th[1])} | {_thesis(th[2])} | "
+                     + " | ".join(cells) + f" | {names} |")
+    return "\n".join(lines) + "\n"
+
+
+def findings(iou4, iou2, drive) -> list[str]:
+    """One line per thesis conclusion: reproduced, not reproduced, or not run."""
+    def ds(exp):
+        rows = drive.get(exp, [])
+        return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
+
+    out = []
+    if iou2:
+        road, lane = (iou2["classes"][c]["iou"] or 0.0 for c in ("road", "lane"))
+        ok = road >= THESIS_42["road"] - 0.1 and lane >= THESIS_42["lane"] - 0.1
+        out.append(f"Roads and lanes can be segmented from three cameras (thesis road 0.924, lane "
+                   f"0.756): {'reproduced' if ok else 'not reproduced'} (bevkit road "
+                   f"{road:.3f}, lane {lane:.3f}).")
+    else:
+        out.append("Roads and lanes can be segmented from three cameras: not run.")
+    if iou4:
+        ped = iou4["classes"]["pedestrian"]["iou"] or 0.0
+        out.append(f"Pedestrians are the hardest class (thesis 0.013): bevkit {ped:.3f}, "
+                   f"{'reproduced' if ped == min((r['iou'] or 0) for r in iou4['classes'].values()) else 'not reproduced'}"  # noqa: E501
+                   " (lowest of the four classes).")
+    p, r, n = ds("privileged"), ds("pred_road_lane"), ds("no_road_lane")
+    if p is not None and r is not None:
+        out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
+                   f"DS): {'reproduced' if p - r <= 0.1 else 'not reproduced'} (bevkit "
+                   f"{r - p:+.3f}).")
+    else:
+        out.append("Predicted roads and lanes cost little without fine-tuning: not run.")
+    if p is not None and n is not None:
+        out.append(f"Road and lane channels are not needed (thesis 0.868 without vs 0.778 "
+                   f"with): {'reproduced' if n >= p - 0.05 else 'not reproduced'} (bevkit "
+                   f"{n:.3f} vs {p:.3f}).")
+    else:
+        out.append("Road and lane channels are not needed: not run.")
+    for exp, claim, good in (
+            ("target_heatmap", "A target heatmap cannot replace the route (thesis DS 0.018)",
+             lambda d: d < 0.2),
+            ("pred_route", "A predicted route drives worse than the privileged one (thesis "
+             "0.484)", lambda d: p is not None and d < p - 0.1),
+            ("gt_tl_binary", "One binary light channel is enough (thesis 0.747)",
+             lambda d: p is not None and d >= p - 0.1),
+            ("pred_tl_binary", "The predicted binary light channel costs some DS (thesis 0.659)",
+             lambda d: p is not None and d < p),
+            ("tl_flag_measurement", "The light flag in the measurement vector fails (thesis "
+             "DS < 0.05)", lambda d: d < 0.1)):
+        d = ds(exp)
+        if d is None:
+            out.append(f"{claim}: not run.")
+        else:
+            out.append(f"{claim}: {'reproduced' if good(d) else 'not reproduced'} (bevkit "
+                       f"{d:.3f}).")
+    return out
+
+
+def write_report(root: Path, preset: str = "cpu") -> str:
+    """Assemble ``root/README.md`` from the result files under ``root``; returns the text."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BevkitError(f"'{root}' does not exist; run the study first (tools/reproduce.sh) "
+                          "or pass the folder that holds its results")
+    iou4 = _read(root / "simplebev-4c" / "iou_val.json")
+    iou2 = _read(root / "simplebev-2c" / "iou_val.json")
+    route = _read(root / "route" / "route_val.json")
+    red = _read(root / "redlight" / "redlight_val.json")
+    drive = drive_results(root)
+    parts = [f"# bevkit study report ({preset} preset)", "",
+             "Every bevkit number below was measured by the command named in its section; the "
+             "thesis' numbers are beside them. `not run` means no result file was found.", "",
+             "## Findings", ""]
+    parts += [f"- {line}" for line in findings(iou4, iou2, drive)]
+    parts += ["", "## Perception (offline, validation split)", "",
+              iou_table(iou4, THESIS_41, "Table 4.1: SimpleBEV, 4 classes"),
+              iou_table(iou2, THESIS_42, "Table 4.2: SimpleBEV, 2 classes")]
+    parts += ["### Route model", ""]
+    if route:
+        parts.append(route.get("table") or json.dumps({k: route[k] for k in route
+                                                       if k in ("iou", "junction", "other")}))
+    else:
+        parts.append("not run")
+    parts += ["", "### Red-light classifier", ""]
+    if red:
+        parts.append(red.get("table") or "see redlight/redlight_val.json")
+    else:
+        parts.append("not run")
+    parts += ["", "## Closed loop", "",
+              "Suite scores are means over the suite's episodes per agent, then mean +- sample "
+              "std over agents (seeds).", ""]
+    for t in TABLE_TITLES:
+        parts.append(drive_table(t, drive))
+    suites = sorted({r.get("suite", "?") for rows in drive.values() for r in rows})
+    if suites:
+        parts.append(f"Suites: {', '.join(suites)}.\n")
+    data = _read(root / "dataset.json")
+    if data:
+        parts += ["## Dataset", "", "```", json.dumps(data, indent=1)[:3000], "```", ""]
+    bench = _read(root / "bench_models.json")
+    if bench:
+        parts += ["## Model runtimes (tools/bench_models.py)", "", "| preset | model | params | "
+                  "infer ms/frame | train samples/s |", "|---|---|---|---|---|"]
+        for p_name, models in bench.items():
+            if p_name == "meta" or not isinstance(models, dict):
+                continue
+            for m_name, f in models.items():
+                if isinstance(f, dict):
+                    parts.append(f"| {p_name} | {m_name} | {f.get('params', '-')} | "
+                                 f"{f.get('infer_ms', '-')} | {f.get('train_samples_per_s', '-')} |")
+        parts.append("")
+    figs = sorted(p.relative_to(root) for p in root.rglob("*.png"))
+    if figs:
+        parts += ["## Figures", ""] + [f"- [{f}]({f})" for f in figs] + [""]
+    text = "\n".join(parts).rstrip() + "\n"
+    (root / "README.md").write_text(text)
+    return text
+
+
+__all__ = ["EXPERIMENTS", "THESIS_41", "THESIS_42", "drive_results", "findings", "mean_std",
+           "write_report"]

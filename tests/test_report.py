@@ -1,0 +1,79 @@
+"""`bevkit report` on a folder of fixture results (issue 8): the tables, exactly."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bevkit import BevkitError
+from bevkit.cli import main
+from bevkit.report.study import mean_std, write_report
+
+
+def _iou(classes: dict, frames=100):
+    return {"split": "val", "frames": frames, "miou": sum(classes.values()) / len(classes),
+            "classes": {c: {"iou": v, "best_threshold": 0.45, "best_iou": v + 0.01}
+                        for c, v in classes.items()}}
+
+
+def _drive(agent, ds, rc, is_):
+    return {"agent": agent, "suite": "endless-cpu", "mean": {"DS": ds, "RC": rc, "IS": is_}}
+
+
+@pytest.fixture
+def results(tmp_path):
+    root = tmp_path / "cpu"
+    for name, classes in (("simplebev-4c", {"road": 0.9, "lane": 0.5, "vehicle": 0.6,
+                                            "pedestrian": 0.1}),
+                          ("simplebev-2c", {"road": 0.95, "lane": 0.7})):
+        (root / name).mkdir(parents=True)
+        (root / name / "iou_val.json").write_text(json.dumps(_iou(classes)))
+    for exp, rows in (("privileged", [("roach-cpu-s0", 0.8, 0.9, 0.85),
+                                      ("roach-cpu-s1", 0.6, 0.8, 0.75)]),
+                      ("pred_road_lane", [("roach-cpu-s0", 0.75, 0.85, 0.8)]),
+                      ("tl_flag_measurement", [("tlflag-cpu-s0", 0.02, 0.1, 0.9)])):
+        d = root / "drive" / exp
+        d.mkdir(parents=True)
+        for agent, ds, rc, is_ in rows:
+            (d / f"{agent}.json").write_text(json.dumps(_drive(agent, ds, rc, is_)))
+    return root
+
+
+def test_report_tables_exactly(results, capsys):
+    assert main(["report", "--out", str(results), "--preset", "cpu"]) == 0
+    text = (results / "README.md").read_text()
+    assert ("| lane | 0.756 | 0.700 | 0.45 | 0.710 |\n"
+            "| road | 0.924 | 0.950 | 0.45 | 0.960 |") in text                   # Table 4.2
+    assert "| pedestrian | 0.013 | 0.100 | 0.45 | 0.110 |" in text               # Table 4.1
+    # Table 4.3: mean +- sample std over two agents; one agent has no std; missing rows say so
+    assert ("| privileged expert | 0.778 +- 0.192 | 0.927 +- 0.159 | 0.785 +- 0.089 | "
+            "0.700 +- 0.141 | 0.850 +- 0.071 | 0.800 +- 0.071 | roach-cpu-s0, roach-cpu-s1 |"
+            ) in text
+    assert ("| predicted roads and lanes (no fine-tuning) | 0.729 +- 0.196 | 0.844 +- 0.228 | "
+            "0.813 +- 0.011 | 0.750 | 0.850 | 0.800 | roach-cpu-s0 |") in text
+    assert ("| target heatmap instead of the route | 0.018 +- 0.012 | 0.027 +- 0.011 | "
+            "0.858 +- 0.041 | not run | not run | not run | - |") in text
+    assert ("| binary light flag in the measurement vector | < 0.05 | - | - | 0.020 | 0.100 | "
+            "0.900 | tlflag-cpu-s0 |") in text
+    # findings name each conclusion's outcome
+    assert "Predicted roads and lanes cost little without fine-tuning (thesis -0.049 DS): " \
+           "reproduced (bevkit +0.050)." in text
+    assert "The light flag in the measurement vector fails (thesis DS < 0.05): reproduced " \
+           "(bevkit 0.020)." in text
+    assert "A target heatmap cannot replace the route (thesis DS 0.018): not run." in text
+
+
+def test_report_refuses_missing_folder_and_bad_json(tmp_path, results, capsys):
+    assert main(["report", "--out", str(tmp_path / "nothing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (results / "simplebev-2c" / "iou_val.json").write_text("{broken")
+    with pytest.raises(BevkitError, match="not valid JSON"):
+        write_report(results)
+
+
+def test_mean_std_is_the_sample_std():
+    assert mean_std([]) == (None, None)
+    assert mean_std([0.5]) == (0.5, None)
+    m, s = mean_std([0.8, 0.6])
+    assert m == pytest.approx(0.7) and s == pytest.approx(0.1414213562)
