@@ -145,6 +145,23 @@ def cmd_eval_supervised(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    import dataclasses
+    from bevkit.study import PRESETS, run
+    cfg = dataclasses.replace(PRESETS[args.preset])
+    for key in ("data", "runs", "out", "suite"):
+        if getattr(args, key):
+            setattr(cfg, key, getattr(args, key))
+    if args.seeds:
+        cfg.seeds = tuple(int(s) for s in args.seeds.split(","))
+    if args.ppo_minutes is not None:
+        cfg.ppo_minutes = args.ppo_minutes
+    if args.workers:
+        cfg.workers = args.workers
+    run(cfg, only=args.only.split(",") if args.only else None, dry_run=args.dry_run)
+    return 0
+
+
 def cmd_report(args) -> int:
     from bevkit.report.study import write_report
     text = write_report(Path(args.out), args.preset)
@@ -302,6 +319,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, default=0)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_dataset)
+
+    p = sub.add_parser("study", help="the whole study: collect, train, evaluate, report "
+                       "(resumable; finished steps are skipped)")
+    p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
+    p.add_argument("--data", help="dataset folder (default datasets/PRESET)")
+    p.add_argument("--runs", help="run folders (default runs/study-PRESET)")
+    p.add_argument("--out", help="results and report (default reports/PRESET)")
+    p.add_argument("--suite", help="closed-loop suite (default: the preset's)")
+    p.add_argument("--seeds", help="agent seeds, e.g. 0,1,2")
+    p.add_argument("--ppo-minutes", type=float, help="PPO budget per agent")
+    p.add_argument("--workers", type=int, help="closed-loop evaluation processes")
+    p.add_argument("--only", help="run only the steps whose names start with these (comma list)")
+    p.add_argument("--dry-run", action="store_true", help="print the plan, run nothing")
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("report", help="assemble the thesis tables from the result files "
                        "under --out into --out/README.md")

@@ -1,0 +1,195 @@
+"""The whole study as one resumable plan: collect, train, evaluate, report (issue 8).
+
+`tools/reproduce.sh --preset cpu` and `bevkit study --preset cpu` run `plan(StudyConfig)`: a
+list of steps, each one bevkit command line (the same commands a user types, run as
+subprocesses so a crash or interruption of one step leaves the others intact). A finished step
+leaves a marker ``OUT/.study/NAME.json`` (its command, seconds and finish time) and is skipped
+next time; an unfinished one is simply run again, and every bevkit command resumes from what it
+had written (the collector, the supervised trainers and PPO all checkpoint). At the end each
+step's time is printed and ``bevkit report`` assembles ``OUT/README.md``.
+
+Experiments (SPEC 14), by the folder their results go to under ``OUT/drive/``:
+``privileged`` (frozen privileged agents), ``pred_road_lane`` (the same agents with SimpleBEV's
+roads and lanes, no fine-tuning), ``no_road_lane``, ``target_heatmap``, ``pred_route`` (one agent,
+twice the PPO budget), ``gt_tl_binary``, ``pred_tl_binary`` and ``tl_flag_measurement`` (agents
+trained with that pipeline).
+
+Perception models used in the loop are this study's runs (``RUNS/simplebev-2c``, ``RUNS/route``,
+``RUNS/redlight``), passed as ``BEVKIT_MODELS``; with ``frozen_agents`` (the quickstart) the
+frozen agents' closed-loop rows use the committed cpu-preset checkpoints instead, because a
+frozen agent needs models of its own BEV size.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from bevkit import BevkitError
+
+AGENT_EXPERIMENTS = ("no_road_lane", "target_heatmap", "pred_route", "gt_tl_binary",
+                     "pred_tl_binary", "tl_flag_measurement")
+
+
+@dataclass
+class StudyConfig:
+    preset: str = "cpu"
+    data: str = ""                      # dataset folder (default datasets/PRESET)
+    runs: str = ""                      # run folders (default runs/study-PRESET)
+    out: str = ""                       # results and report (default reports/PRESET)
+    episodes: int = 60                  # dataset: episodes of episode_s seconds
+    episode_s: float = 60.0
+    towns: str = "Town01-Town06"
+    seeds: tuple = (0, 1, 2)
+    ppo_minutes: float = 60.0           # per agent (pred_route: twice); 0 = the preset's steps
+    experiments: tuple = AGENT_EXPERIMENTS
+    frozen_agents: tuple = ()           # use these shipped agents as the privileged ones
+    suite: str = "endless-cpu"
+    workers: int = 1                    # closed-loop evaluation processes
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.data = self.data or f"datasets/{self.preset}"
+        self.runs = self.runs or f"runs/study-{self.preset}"
+        self.out = self.out or f"reports/{self.preset}"
+
+
+PRESETS = {
+    "cpu": StudyConfig(preset="cpu"),
+    "tiny": StudyConfig(preset="tiny", episodes=6, episode_s=20.0, towns="Town01,Town03",
+                        seeds=(0,), ppo_minutes=0.0, suite="endless-tiny",
+                        frozen_agents=("roach-cpu-s0",)),
+    "paper": StudyConfig(preset="paper", episodes=1200, ppo_minutes=0.0, suite="endless",
+                         workers=4),
+}
+
+
+@dataclass
+class Step:
+    name: str
+    argv: list[str]
+    stdout: str | None = None           # write the command's stdout to this file
+    env: dict = field(default_factory=dict)
+
+
+def plan(c: StudyConfig) -> list[Step]:
+    P, data, runs, out = c.preset, c.data, c.runs, c.out
+    models = f"simplebev={runs}/simplebev-2c,route={runs}/route,redlight={runs}/redlight"
+    steps = [
+        Step("collect", ["collect", "--out", data, "--episodes", str(c.episodes), "--seconds",
+                         str(c.episode_s), "--towns", c.towns, "--preset", P, "--quiet"]),
+        Step("dataset-info", ["dataset", "info", data, "--json"], stdout=f"{out}/dataset.json"),
+    ]
+    for k, classes in (("4c", "road,lane,vehicle,pedestrian"), ("2c", "road,lane")):
+        steps += [
+            Step(f"train-simplebev-{k}", ["train", "simplebev", "--data", data, "--classes",
+                                          classes, "--preset", P, "--out",
+                                          f"{runs}/simplebev-{k}", "--quiet"]),
+            Step(f"eval-simplebev-{k}", ["eval", "iou", "--ckpt", f"{runs}/simplebev-{k}",
+                                         "--data", data, "--out", f"{out}/simplebev-{k}",
+                                         "--json"], stdout=f"{out}/simplebev-{k}/eval.log.json")]
+    for m in ("route", "redlight"):
+        steps += [
+            Step(f"train-{m}", ["train", m, "--data", data, "--preset", P, "--out",
+                                f"{runs}/{m}", "--quiet"]),
+            Step(f"eval-{m}", ["eval", m, "--ckpt", f"{runs}/{m}", "--data", data, "--out",
+                               f"{out}/{m}", "--json"], stdout=f"{out}/{m}/eval.log.json")]
+
+    def ppo(name, obs, seed, factor=1.0):
+        argv = ["train", "ppo", "--preset", P, "--seed", str(seed), "--obs", obs, "--out",
+                f"{runs}/{name}"]
+        if c.ppo_minutes > 0:
+            argv += ["--minutes", str(c.ppo_minutes * factor)]
+        elif factor != 1.0:
+            from bevkit.train.ppo import get_ppo_config
+            argv += ["--steps", str(int(get_ppo_config(P).total_steps * factor))]
+        return Step(f"train-{name}", argv, env={"BEVKIT_MODELS": models})
+
+    def drive(exp, agent, obs, name, env_models):
+        return Step(f"drive-{exp}-{name}", ["eval", "drive", "--agent", agent, "--suite",
+                                            c.suite, "--obs", obs, "--workers", str(c.workers),
+                                            "--json"],
+                    stdout=f"{out}/drive/{exp}/{name}.json", env={"BEVKIT_MODELS": env_models})
+
+    if c.frozen_agents:
+        privileged = [(a, a) for a in c.frozen_agents]
+        frozen_models = ""      # the committed checkpoints (the perception defaults)
+    else:
+        privileged = []
+        for s in c.seeds:
+            steps.append(ppo(f"roach-{P}-s{s}", "privileged", s))
+            privileged.append((f"{runs}/roach-{P}-s{s}/agent", f"roach-{P}-s{s}"))
+        frozen_models = models
+    for agent, name in privileged:
+        steps.append(drive("privileged", agent, "privileged", name, frozen_models))
+        steps.append(drive("pred_road_lane", agent, "pred_road_lane", name, frozen_models))
+    for exp in c.experiments:
+        seeds = c.seeds[:1] if exp == "pred_route" else c.seeds
+        for s in seeds:
+            name = f"{exp.replace('_', '-')}-{P}-s{s}"
+            steps.append(ppo(name, exp, s, 2.0 if exp == "pred_route" else 1.0))
+            steps.append(drive(exp, f"{runs}/{name}/agent", exp, name, models))
+    steps.append(Step("report", ["report", "--preset", P, "--out", out]))
+    return steps
+
+
+def run(c: StudyConfig, only: list[str] | None = None, dry_run: bool = False,
+        log=print) -> list[dict]:
+    """Run the plan (skipping finished steps); returns one record per step."""
+    out = Path(c.out)
+    marks = out / ".study"
+    records = []
+    steps = plan(c)
+    if only:
+        unknown = [o for o in only if not any(s.name.startswith(o) for s in steps)]
+        if unknown:
+            raise BevkitError(f"no study step starts with {unknown}; steps: "
+                              f"{', '.join(s.name for s in steps)}")
+        steps = [s for s in steps if any(s.name.startswith(o) for o in only)]
+    for s in steps:
+        mark = marks / f"{s.name}.json"
+        cmd = [sys.executable, "-m", "bevkit.cli", *s.argv]
+        if mark.exists():
+            rec = json.loads(mark.read_text())
+            rec["skipped"] = True
+            records.append(rec)
+            log(f"[study] {s.name}: done before ({rec['seconds']:.0f} s), skipped")
+            continue
+        log(f"[study] {s.name}: bevkit {' '.join(s.argv)}")
+        if dry_run:
+            records.append({"step": s.name, "argv": s.argv, "seconds": 0.0, "dry_run": True})
+            continue
+        t0 = time.time()
+        env = {**os.environ, **{k: v for k, v in s.env.items() if v}}
+        if s.stdout:
+            Path(s.stdout).parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(s.stdout + ".part")
+            with open(tmp, "w") as fh:
+                rc = subprocess.call(cmd, stdout=fh, env=env)
+            if rc == 0:
+                tmp.replace(s.stdout)
+        else:
+            rc = subprocess.call(cmd, env=env)
+        dt = time.time() - t0
+        if rc != 0:
+            raise BevkitError(f"study step {s.name} failed (exit {rc}) after {dt:.0f} s; fix "
+                              f"the cause and run the study again: finished steps are skipped "
+                              f"and this one resumes")
+        rec = {"step": s.name, "argv": s.argv, "seconds": round(dt, 1),
+               "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}
+        marks.mkdir(parents=True, exist_ok=True)
+        mark.write_text(json.dumps(rec, indent=1))
+        records.append(rec)
+        log(f"[study] {s.name}: {dt:.0f} s")
+    log("[study] step times: " + ", ".join(
+        f"{r['step']} {r['seconds']:.0f} s" + (" (before)" if r.get("skipped") else "")
+        for r in records))
+    return records
+
+
+__all__ = ["AGENT_EXPERIMENTS", "PRESETS", "Step", "StudyConfig", "plan", "run"]
