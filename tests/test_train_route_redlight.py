@@ -223,6 +223,27 @@ def test_mirror_maps_a_waypoint_pixel_onto_the_mirrored_waypoint():
     assert 0 < int(flipped.sum()) < 16
 
 
+def test_redlight_shuffle_buffer_mixes_row_groups_reproducibly():
+    from bevkit.train.redlight import ShuffleBuffer
+
+    def run():
+        buf, out = ShuffleBuffer(64), []
+        for step in range(40):      # batches of 16 consecutive frames, as row groups give them
+            frames = torch.arange(step * 16, step * 16 + 16)
+            o = buf({"frame": frames, "red_light": (frames // 64 % 2).float()},
+                    np.random.default_rng([0, step]))
+            assert torch.equal(o["red_light"], (o["frame"] // 64 % 2).float())   # rows intact
+            out.append(o["frame"])
+        return torch.stack(out)
+
+    a, b = run(), run()
+    assert torch.equal(a, b)
+    assert len(buf_frames := a.reshape(-1).tolist()) == 640 and len(set(buf_frames)) > 560
+    spread = (a.max(1).values - a.min(1).values).float().mean()
+    assert spread > 40                 # a batch spans several of the incoming batches
+    assert a.max() < 640
+
+
 def test_junction_rule_area_ahead_of_the_ego():
     from bevkit.eval.route import near_junction
     discs = np.array([[20.0, 0.0, 6.0]])                   # a junction 20 m east

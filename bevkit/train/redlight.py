@@ -14,6 +14,19 @@ Augmentation is photometric only (brightness, contrast, colour gain per image,
 `bevkit.train.simplebev.photometric`): no mirror, because light positions are side-specific
 (near-side lights stand on the right of the approach, far-side ones across the junction).
 
+Shuffle buffer: the loop's `RowGroupShuffleSampler` serves each batch from one row group (a
+few seconds of one episode), so a batch's labels are nearly all 0 or all 1 and the red-light
+episodes arrive in bursts; on the cpu run that made the loss swing between 0.01 and 1.5 per
+few hundred samples, BatchNorm's running statistics follow the bursts and validation F1 stayed
+0. The task therefore decorrelates the stream itself, like a tf.data shuffle buffer:
+each incoming batch goes into a buffer of ``shuffle_buffer`` frames (cpu 4096, ~7 episodes,
+~160 MB of 160x80 images) and the step trains on as many frames drawn uniformly from the
+buffer (once it is full the incoming frames take the drawn frames' slots; while it fills,
+frames may be drawn twice).
+The draws use the rng the loop passes in, so a run is reproducible; the buffer is not part
+of ``last.pt``, so a resumed run refills it (not bit-identical to an uninterrupted one).
+``shuffle_buffer=0`` turns it off. It runs in `augment`, i.e. only with augmentation on.
+
 Class balance: red-light frames are a minority (about 13 % of the cpu dataset). When the
 dataset folder is known (``data=...``, which ``bevkit train redlight`` passes), the positives
 of the train split are counted from the ``red_light`` column with plain pyarrow before
@@ -44,7 +57,7 @@ PRESETS = {
     # running) at 1 thread: ~1.1 s per step of 16 (the front-camera read is ~0.9 ms a frame).
     # 1600 steps (25.6k samples, ~0.8 epoch) fit the OneCycle schedule in ~35-40 min with
     # up to four jobs sharing the two cores; the 44-minute guard stops it on a busier one.
-    "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adamw", lr=2e-3,
+    "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adamw", lr=1e-3,
                        schedule="onecycle", weight_decay=1e-2, max_steps=1600, max_minutes=44,
                        val_every=300, val_frames=600, threads=1),
     "tiny": TrainConfig(preset="tiny", batch_size=4, optimizer="adamw", lr=2e-3,
@@ -75,6 +88,45 @@ def class_balance(root, split: str = "train") -> dict:
             "positive_share": positives / frames if frames else 0.0}
 
 
+class ShuffleBuffer:
+    """A shuffle buffer over batches of dicts of tensors (see the module docstring): a fixed
+    array of ``size`` slots; while it fills, incoming frames take free slots and the output is
+    drawn from the filled ones; once full, the drawn slots are replaced by the incoming frames."""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self.items: dict[str, torch.Tensor] | None = None
+        self.filled = 0
+
+    def __len__(self):
+        return self.filled
+
+    def __call__(self, batch: dict, rng: np.random.Generator) -> dict:
+        n = len(batch["frame"])
+        if self.size <= n:
+            return batch
+        keys = [k for k, v in batch.items() if torch.is_tensor(v) and len(v) == n]
+        if self.items is None:
+            self.items = {k: torch.empty((self.size,) + tuple(batch[k].shape[1:]),
+                                         dtype=batch[k].dtype) for k in keys}
+        if self.filled < self.size:
+            k = min(n, self.size - self.filled)
+            for key in keys:
+                self.items[key][self.filled:self.filled + k] = batch[key][:k]
+            self.filled += k
+            pick = torch.from_numpy(rng.choice(self.filled, size=n, replace=False))
+            out = {key: v[pick] for key, v in self.items.items()}
+            if k < n:                            # the rest replaces drawn slots
+                for key in keys:
+                    self.items[key][pick[:n - k]] = batch[key][k:]
+        else:
+            pick = torch.from_numpy(rng.choice(self.size, size=n, replace=False))
+            out = {key: v[pick] for key, v in self.items.items()}
+            for key in keys:
+                self.items[key][pick] = batch[key]
+        return {**batch, **out}
+
+
 class RedLightTask(Task):
     name = "redlight"
     metric = "f1"
@@ -85,6 +137,7 @@ class RedLightTask(Task):
         self.pos_weight = float(options.get("pos_weight") or rl.DEFAULT_POS_WEIGHT)
         self.data = options.get("data")
         self.balance: dict | None = None
+        self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
 
     def check_data(self, meta: dict) -> None:
         names = tuple(meta.get("cameras", {}).get("names", ()))
@@ -114,6 +167,7 @@ class RedLightTask(Task):
 
     def augment(self, batch, rng):
         from bevkit.train.simplebev import photometric
+        batch = self.buffer(batch, rng)
         imgs = photometric(batch["cameras"].float() / 255.0, rng)
         return {**batch, "cameras": imgs}
 
@@ -179,17 +233,23 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     return model.to(device).eval(), rec
 
 
-def task_and_config(preset: str, data=None, pos_weight=None, model=None, **changes):
+SHUFFLE_BUFFER = {"paper": 16384, "cpu": 4096, "tiny": 16}
+
+
+def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
+                    **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     opts = {"data": None if data is None else str(data), "model": dict(model or {}),
-            "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight)}
+            "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
+            "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
+                                  else shuffle_buffer)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
 
 
-__all__ = ["RedLightTask", "PRESETS", "class_balance", "expected_spec", "load",
+__all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "class_balance", "expected_spec", "load",
            "task_and_config", "CAMERA"]

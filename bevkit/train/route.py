@@ -20,6 +20,14 @@ column S-1-c) and the waypoints' y negated -- drawn from the rng the loop passes
 function of (seed, step)). The mirrored scene drives on the other side of the road; the lane
 choice then has to come from the waypoints rather than from a keep-right prior.
 
+Shuffle buffer (`bevkit.train.redlight.ShuffleBuffer`, ``shuffle_buffer`` frames: cpu 4096):
+the loop's row-group sampler serves each batch from a few seconds of one episode, and on the
+first cpu run (Adam at a constant 1e-3) validation IoU peaked at 0.80 after 1000 steps and
+then drifted down to 0.68 while the training loss kept falling -- the weights chase the
+latest episodes (long straight roads, then a run of turns). BatchNorm was not the cause (batch
+statistics at evaluation gave the same IoU). Training steps therefore draw their frames from a
+buffer of recent frames spanning several episodes; the masks are kept as uint8 (binary) in it.
+
 Validation metric ``iou``: route IoU at 0.5 summed over the validation frames
 (`bevkit.eval.iou.IoUStats(["route"])`), the figure `bevkit eval route` reports.
 """
@@ -81,6 +89,8 @@ class RouteTask(Task):
         self.cfg = rt.preset_config(preset, **dict(options.get("model") or {}))
         self.flip_p = float(options.get("flip_p", 0.5))
         self.pos_weight = options.get("pos_weight")
+        from bevkit.train.redlight import ShuffleBuffer
+        self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
 
     def check_data(self, meta: dict) -> None:
         bev = meta.get("bev", {})
@@ -101,6 +111,9 @@ class RouteTask(Task):
         return rt.model_spec(self.cfg)
 
     def augment(self, batch, rng):
+        if self.buffer.size > 0:
+            batch = self.buffer({**batch, "masks": (batch["masks"] > 0.5).to(torch.uint8)}, rng)
+            batch = {**batch, "masks": batch["masks"].float()}
         flip = torch.from_numpy(rng.random(len(batch["frame"])) < self.flip_p)
         masks, wp = mirror(batch["masks"], batch["targets"], flip)
         return {**batch, "masks": masks, "targets": wp}
@@ -166,15 +179,20 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     return model.to(device).eval(), rec
 
 
-def task_and_config(preset: str, flip_p=None, model=None, **changes):
+SHUFFLE_BUFFER = {"paper": 16384, "cpu": 4096, "tiny": 16}
+
+
+def task_and_config(preset: str, flip_p=None, model=None, shuffle_buffer=None, **changes):
     """(RouteTask, TrainConfig) of a preset; ``changes`` with value None are ignored."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
-    opts = {"flip_p": 0.5 if flip_p is None else float(flip_p), "model": dict(model or {})}
+    opts = {"flip_p": 0.5 if flip_p is None else float(flip_p), "model": dict(model or {}),
+            "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
+                                  else shuffle_buffer)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RouteTask(preset, opts), cfg
 
 
-__all__ = ["RouteTask", "PRESETS", "MASK_CLASSES", "INPUT_CLASSES", "mirror", "expected_spec",
+__all__ = ["RouteTask", "PRESETS", "SHUFFLE_BUFFER", "MASK_CLASSES", "INPUT_CLASSES", "mirror", "expected_spec",
            "load", "task_and_config", "check_area"]
