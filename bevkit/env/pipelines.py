@@ -12,9 +12,18 @@ left to right, e.g. ``privileged``, ``no_road_lane``, ``no_road_lane+gt_tl_binar
 | `target_heatmap` | route channel -> Gaussian (sigma `HEATMAP_SIGMA_M`) at the next target waypoint, ego-relative from GNSS + compass | 0 |
 | `gt_tl_binary` | 4 stop-zone channels -> 1 channel, all ones when affected by a red light (ground truth) | -3 |
 | `tl_flag_measurement` | drop the 4 stop-zone channels; append the red-light flag to the measurements | -4, +1 meas |
-| `pred_road_lane` | road/lane channels from a SimpleBEV checkpoint | 0 (not yet) |
-| `pred_route` | route channel from a route-model checkpoint | 0 (not yet) |
-| `pred_tl_binary` | binary TL channel from the red-light classifier | -3 (not yet) |
+| `pred_road_lane` | road (0) and lane (2) channels -> SimpleBEV's road and lane masks (sigmoid >= 0.5) from the 3 rendered cameras; lane is 1.0 (one lane class) | 0 |
+| `pred_route` | route channel (1) -> the route model's mask (>= 0.5) from the road/lane channels present (ground truth, or predicted after `pred_road_lane`) and the next 5 target waypoints (GNSS + compass) | 0 |
+| `pred_tl_binary` | 4 stop-zone channels -> 1 channel, all ones when the red-light classifier (front camera) says prob >= 0.5 | -3 |
+
+Model-backed transforms (`pred_*`) take their models from `bevkit.env.perception`: the env that
+runs the pipeline owns a `Perception` that loads the checkpoints (defaults
+`perception.DEFAULT_MODELS` under ``checkpoints/``; ``RoachEnv(models=...)``, ``bevkit eval drive
+--models simplebev=PATH,route=PATH`` or ``$BEVKIT_MODELS`` override them), renders and
+JPEG-round-trips the cameras like the dataset, and times each model per step.
+`Pipeline.check_available(models, cfg)` refuses a missing or mismatched checkpoint before an
+episode starts. A model-backed transform needs the channels it replaces or reads to be present
+when it runs (e.g. ``pred_route+no_road_lane`` works, ``no_road_lane+pred_route`` is refused).
 
 Compatibility: every channel and measurement has a *meaning*; a predicted channel has the same
 meaning as the ground truth it replaces (``pred_road_lane`` gives ``road`` and ``lane``), so an
@@ -157,34 +166,78 @@ class TlFlagMeasurement(Transform):
 
 
 class _ModelBacked(Transform):
-    """A transform that needs a trained perception model (a later issue)."""
+    """A transform backed by a trained perception model (`bevkit.env.perception`); ``kind``
+    names the checkpoint (simplebev, route or redlight) and ``requires`` the channels that
+    must be present when it runs."""
 
     like: Transform = Privileged()
+    kind = ""
+    requires: tuple = ()
 
     def names(self, names, meas):
+        missing = [n for n in self.requires if n not in names]
+        if missing:
+            raise BevkitError(f"observation pipeline step '{self.name}' needs the channel(s) "
+                              f"{', '.join(missing)}, which an earlier step removed; put "
+                              f"'{self.name}' before it")
         return self.like.names(names, meas)
 
-    def __call__(self, obs):
-        raise BevkitError(
-            f"observation pipeline '{self.name}' needs {self.needs}; model-backed pipelines are "
-            "not available yet in this bevkit (use privileged, no_road_lane, target_heatmap, "
-            "gt_tl_binary or tl_flag_measurement)")
+    @staticmethod
+    def perception(obs):
+        from bevkit.env.perception import perception_of
+        return perception_of(obs.ctx)
 
 
 class PredRoadLane(_ModelBacked):
+    """Road (0) and lane (2) channels -> SimpleBEV's masks (sigmoid >= 0.5) from the three
+    cameras. The prediction has one lane class (the 2-class model is trained on the `lane`
+    layer, all markings), so the lane channel is all 1.0 where a marking is predicted, where
+    the privileged channel codes broken markings as 120/255."""
+
     name = "pred_road_lane"
     needs = "a SimpleBEV segmenter checkpoint with road and lane classes (bevkit train simplebev)"
+    kind = "simplebev"
+    requires = ("road", "lane")
+
+    def __call__(self, obs):
+        road, lane = self.perception(obs).road_lane()
+        obs.channels[obs.names.index("road")] = road
+        obs.channels[obs.names.index("lane")] = lane
 
 
 class PredRoute(_ModelBacked):
+    """Route channel (1) -> the route model's mask (sigmoid >= 0.5) from the road and lane
+    channels currently in the observation (ground truth, or SimpleBEV's after
+    ``pred_road_lane``; road >= 0.5 and any lane value > 0, so broken markings count, as in the
+    `lane` layer the model was trained on) and the next 5 target waypoints, ego-relative from
+    GNSS + compass."""
+
     name = "pred_route"
     needs = "a route-generation transformer checkpoint (bevkit train route)"
+    kind = "route"
+    requires = ("road", "route", "lane")
+
+    def __call__(self, obs):
+        road = obs.channels[obs.names.index("road")]
+        lane = obs.channels[obs.names.index("lane")]
+        obs.channels[obs.names.index("route")] = self.perception(obs).route(road, lane)
 
 
 class PredTlBinary(_ModelBacked):
+    """The 4 stop-zone channels -> one channel, all ones when the red-light classifier (front
+    camera) gives probability >= 0.5, like ``gt_tl_binary``."""
+
     name = "pred_tl_binary"
     needs = "a red-light classifier checkpoint (bevkit train redlight)"
+    kind = "redlight"
     like = GtTlBinary()
+    requires = tuple(STOP)
+
+    def __call__(self, obs):
+        red = bool(self.perception(obs).red_light())
+        h, w = obs.channels[0].shape
+        present = [n for n in obs.names if n.startswith("stop")]
+        obs.replace(present, "tl_binary", np.full((h, w), float(red), np.float32))
 
 
 TRANSFORMS: dict[str, Transform] = {t.name: t for t in (
@@ -223,10 +276,25 @@ class Pipeline:
     def signature(self) -> tuple:
         return tuple(self.channel_names), tuple(self.measurement_names)
 
-    def check_available(self) -> None:
-        for t in self.transforms:
-            if isinstance(t, _ModelBacked):
-                t(None)
+    @property
+    def model_kinds(self) -> tuple[str, ...]:
+        """The checkpoints this pipeline needs (simplebev, route, redlight), in that order."""
+        kinds = {t.kind for t in self.transforms if isinstance(t, _ModelBacked)}
+        return tuple(k for k in ("simplebev", "route", "redlight") if k in kinds)
+
+    def check_available(self, models=None, cfg=None) -> dict:
+        """Refuse, with a one-line `BevkitError` naming the path and the fix, a needed
+        checkpoint that is missing or does not fit (sizes only with ``cfg``, a `Config` or a
+        preset name). ``models``: a {kind: path} dict or ``KIND=PATH,...`` string over the
+        defaults. Returns {kind: folder} of the checked checkpoints (reads JSON only)."""
+        if not self.model_kinds:
+            return {}
+        from bevkit.env.perception import check_model, resolve_models
+        if isinstance(cfg, str):
+            from bevkit.config import get_config
+            cfg = get_config(cfg)
+        paths = resolve_models(models)
+        return {k: str(check_model(k, paths[k], cfg, self.spec)[0]) for k in self.model_kinds}
 
     def __call__(self, stack: np.ndarray, meas: np.ndarray, ctx) -> tuple[np.ndarray, np.ndarray]:
         """(15, H, W) float stack and (6,) measurements -> this pipeline's (C, H, W), (M,)."""

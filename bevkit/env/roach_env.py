@@ -21,6 +21,12 @@ Termination (training): any collision, a red-light run, lateral offset above 3.5
 blocked (below 0.1 m/s for `sim.blocked_time_s`, 90 s, for any reason), a pedestrian box of the
 BEV overlapping the ego's footprint. No time limit. ``info["reason"]`` names the termination.
 
+Perception (``obs`` with ``pred_*`` steps): the env owns a `bevkit.env.perception.Perception`
+that loads the checkpoints of ``models`` (a {kind: path} dict or ``simplebev=PATH,...`` string
+over the defaults and ``$BEVKIT_MODELS``) at construction -- a missing or mismatched one is
+refused there -- renders the cameras each step and records the models' latency
+(``env.perception.mean_ms()``).
+
 Evaluation mode (``training=False``, used by `bevkit.eval.drive`): collisions and red lights are
 counted, not terminal; route deviation and the simulator's blocked event (which excuses waiting)
 end the episode; ``max_steps`` truncates it; in route mode reaching the goal ends it.
@@ -229,7 +235,7 @@ class RoachEnv(gym.Env):
     def __init__(self, preset: str = "cpu", obs: str = "privileged", towns=None,
                  training: bool = True, route_mode: str = "endless", max_steps: int | None = None,
                  overrides: list[str] | None = None, cfg: Config | None = None,
-                 render_mode: str | None = None, expert: bool = False):
+                 render_mode: str | None = None, expert: bool = False, models=None):
         self.cfg = cfg or get_config(preset, overrides)
         # expert=True: info["expert_action"] holds the autopilot's action for the returned
         # observation (the label of the imitation warm start, `bevkit.train.ppo`)
@@ -237,7 +243,13 @@ class RoachEnv(gym.Env):
         self._pilot = None
         self.preset = self.cfg.preset
         self.pipeline = Pipeline(obs)
-        self.pipeline.check_available()
+        # model-backed pipelines (pred_*): the perception models, loaded (and a missing or
+        # mismatched checkpoint refused) here, before any episode (`bevkit.env.perception`)
+        self.perception = None
+        if self.pipeline.model_kinds:
+            from bevkit.env.perception import Perception
+            self.perception = Perception(self.pipeline.model_kinds, self.cfg, models,
+                                         pipeline=self.pipeline.spec)
         self.towns = list(towns) if towns else list(TOWNS)
         for t in self.towns:
             if t not in TOWNS:
@@ -333,6 +345,8 @@ class RoachEnv(gym.Env):
         self._layers = layers
         self.history.push(layers)
         stack = self.history.stack()
+        if self.perception is not None:
+            self.perception.new_frame(self.world, snap)
         bev, meas = self.pipeline(stack, measurements(self.world), self)
         return {"bev": (bev * 255.0 + 0.5).astype(np.uint8), "measurements": meas}
 
