@@ -173,7 +173,7 @@ def cmd_eval_drive(args) -> int:
     from bevkit.eval.drive import drive_command
     result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
                            video=args.video, video_episodes=args.video_episodes,
-                           limit=args.limit)
+                           limit=args.limit, models=args.models)
     print(json.dumps(result, indent=2) if args.json else result["table"])
     return 0
 
@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", metavar="DIR", help="write MP4s of chosen episodes here")
     p.add_argument("--video-episodes", default="0", help="episode indices for --video, or all")
     p.add_argument("--limit", type=int, help="run only the first N episodes of the suite")
+    p.add_argument("--models", metavar="KIND=PATH,...",
+                   help="perception checkpoints of pred_* pipelines, e.g. simplebev=PATH,"
+                        "route=PATH,redlight=PATH (default: checkpoints/*-cpu; env BEVKIT_MODELS)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval_drive)
 

@@ -1,7 +1,7 @@
 """Closed-loop evaluation of a frozen agent on a fixed, versioned suite (SPEC 13).
 
 `bevkit eval drive --agent NAME_OR_PATH --suite SUITE [--obs PIPELINE] [--workers W]
-[--video DIR] --json`
+[--models simplebev=PATH,route=PATH,redlight=PATH] [--video DIR] --json`
 
 Suites (`SUITES`, version `SUITE_VERSION`; `suite_episodes(name)` lists them): each episode is
 (town, world seed, vehicles, pedestrians, weather, duration or route length). Traffic is the
@@ -19,6 +19,15 @@ An episode ends at its duration (endless) or goal / time limit (routes), or earl
 deviation (30 m) or blocked (the simulator's rule, 90 s, waiting excused), with no extra
 penalty; collisions and red lights are counted and penalised, not terminal. Scores:
 `bevkit.eval.scoring`. The agent acts with its Beta mode.
+
+Perception in the loop: a ``pred_*`` pipeline runs the SimpleBEV / route / red-light
+checkpoints of ``models`` (defaults `bevkit.env.perception.DEFAULT_MODELS`, overridable with
+``--models`` or ``$BEVKIT_MODELS``) inside the env, on the three rendered cameras batched into
+one forward, without gradients. The checkpoints are checked before the first episode; each
+worker process loads its own copy. The result records ``models`` (path and best.json metric of
+each) and ``perception_ms``: mean milliseconds per step of ``render`` (cameras + JPEG round
+trip), ``simplebev``, ``route``, ``redlight`` and their ``total``, over all steps of the suite
+(per episode in ``episodes[i].perception_ms``).
 """
 
 from __future__ import annotations
@@ -85,7 +94,8 @@ def suite_hash(name: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None) -> dict:
+def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None,
+                models=None) -> dict:
     """Run one suite episode with a frozen agent; returns its scores."""
     import torch
     from bevkit.agents import load_agent
@@ -93,7 +103,8 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     torch.set_num_threads(1)
     agent = load_agent(agent_ref, obs)
     env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
-                   towns=[episode["town"]], training=False, route_mode=episode["route_mode"])
+                   towns=[episode["town"]], training=False, route_mode=episode["route_mode"],
+                   models=models)
     dt = env.cfg.sim.dt
     options = {k: episode[k] for k in ("town", "seed", "vehicles", "pedestrians", "weather",
                                        "route_mode")}
@@ -141,6 +152,8 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     res.update({"end": REASONS[info["reason"]] or "timeout", "steps": steps,
                 "sim_s": round(steps * dt, 1), "wall_s": round(time.perf_counter() - t0, 2),
                 "policy_ms_per_step": round(policy_s / max(1, steps) * 1e3, 3)})
+    if env.perception is not None:
+        res["perception_ms"] = {k: round(v, 3) for k, v in env.perception.mean_ms().items()}
     if video:
         res["video"] = str(video)
     return res
@@ -152,13 +165,20 @@ def _worker(args):
 
 def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 1,
              video: str | None = None, video_episodes="0", limit: int | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, models=None) -> dict:
     from bevkit.agents import load_agent
     agent = load_agent(agent_ref)
     obs = obs or agent.pipeline
     agent.check_obs(obs)
+    from bevkit.config import get_config
+    from bevkit.env.perception import check_model, describe, resolve_models
     from bevkit.env.pipelines import Pipeline
-    Pipeline(obs).check_available()
+    pipe = Pipeline(obs)
+    # the checkpoints of a pred_* pipeline, checked against the agent's env before any episode
+    cfg = get_config(agent.meta.get("env_preset", agent.preset))
+    models = resolve_models(models)
+    used = {k: describe(k, *check_model(k, models[k], cfg, pipe.spec)) for k in pipe.model_kinds}
+    models = {k: models[k] for k in pipe.model_kinds} or None
     episodes = suite_episodes(suite)
     if limit:
         episodes = episodes[:limit]
@@ -176,7 +196,7 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
         Path(video).mkdir(parents=True, exist_ok=True)
     ref = str(agent.folder)
     jobs = [(ref, e, obs, str(Path(video) / f"{suite}-{e['index']:02d}-{e['town']}.mp4")
-             if video and e["index"] in chosen else None) for e in episodes]
+             if video and e["index"] in chosen else None, models) for e in episodes]
     t0 = time.perf_counter()
     from tqdm import tqdm
     if workers == 1:
@@ -192,6 +212,9 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
            "agent": agent.name, "agent_folder": ref, "obs": obs,
            "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
            "wall_s": round(time.perf_counter() - t0, 1), "workers": workers}
+    if used:
+        out["models"] = used
+        out["perception_ms"] = perception_mean(results)
     out["table"] = format_table(out)
     return out
 
@@ -207,6 +230,9 @@ def format_table(res: dict) -> str:
                      f"{c['collision_pedestrian']:4d} {c['collision_static']:4d} "
                      f"{c['red_light']:4d} {100 * e['outside_share']:5.1f} {e['end']}")
     m = res["mean"]
+    if res.get("perception_ms"):
+        lines.append("perception ms per step: " + ", ".join(
+            f"{k} {v:.1f}" for k, v in res["perception_ms"].items()))
     lines.append(f"mean DS {m['DS']:.3f}  RC {m['RC']:.3f}  IS {m['IS']:.3f}  "
                  f"(std over episodes {m['DS_std']:.3f}, {m['RC_std']:.3f}, {m['IS_std']:.3f}); "
                  f"{m['driven_km']:.2f} km; per km: "
@@ -214,7 +240,17 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def perception_mean(results: list[dict]) -> dict:
+    """Mean milliseconds per step of each perception stage over all steps of the episodes."""
+    steps = sum(r["steps"] for r in results if "perception_ms" in r)
+    keys = [k for r in results for k in r.get("perception_ms", {})]
+    return {k: round(sum(r["perception_ms"].get(k, 0.0) * r["steps"] for r in results
+                         if "perception_ms" in r) / max(1, steps), 3)
+            for k in dict.fromkeys(keys)}
+
+
 def drive_command(agent: str, suite: str, obs: str | None = None, workers: int = 1,
-                  video: str | None = None, video_episodes="0", limit: int | None = None) -> dict:
+                  video: str | None = None, video_episodes="0", limit: int | None = None,
+                  models=None) -> dict:
     """What `bevkit eval drive` runs."""
-    return evaluate(agent, suite, obs, workers, video, video_episodes, limit)
+    return evaluate(agent, suite, obs, workers, video, video_episodes, limit, models=models)
