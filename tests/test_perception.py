@@ -1,0 +1,264 @@
+"""Perception in the loop (issue 8): the model-backed observation pipelines on the tiny preset
+with throwaway tiny models -- stack shapes and meanings, refusals before the episode, latency,
+camera preprocessing identical to the dataset reader's, and the closed-loop harness."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit import BevkitError
+from bevkit.data.collect import CollectConfig, collect
+from bevkit.data.dataset import BevDataset, read_meta
+from bevkit.data.writer import encode_jpeg
+from bevkit.env import perception as P
+from bevkit.env.pipelines import Pipeline, check_compatible
+from bevkit.env.roach_env import RoachEnv
+from bevkit.train.supervised import train
+
+TINY = dict(preset="tiny", towns=["Town01"], training=False,
+            overrides=["sim.vehicles=3", "sim.pedestrians=3"])
+GT_EQUIVALENT = {"pred_road_lane": "privileged", "pred_route": "privileged",
+                 "pred_tl_binary": "gt_tl_binary",
+                 "pred_road_lane+pred_route+pred_tl_binary": "gt_tl_binary"}
+PIPES = tuple(GT_EQUIVALENT)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread(monkeypatch):
+    monkeypatch.delenv(P.ENV_VAR, raising=False)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pdata") / "tiny"
+    cfg = CollectConfig(towns=["Town01"], episodes=3, episode_s=3.0, preset="tiny",
+                        val_share=0.5)
+    collect(root, cfg, workers=1, progress=False, log=lambda s: None)
+    split = read_meta(root)["counts"]["per_split"]
+    assert split["train"]["frames"] > 0 and split["val"]["frames"] > 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def models(data, tmp_path_factory):
+    """Throwaway tiny checkpoints: SimpleBEV road,lane (and road,vehicle), route, red light."""
+    torch.set_num_threads(1)
+    from bevkit.train import redlight as RL
+    from bevkit.train import route as RT
+    from bevkit.train import simplebev as SB
+    out = tmp_path_factory.mktemp("pmodels")
+    fast = dict(max_steps=2, val_every=1, val_frames=2)
+    runs = {"simplebev": SB.task_and_config("tiny", classes=["road", "lane"], **fast),
+            "simplebev_rv": SB.task_and_config("tiny", classes=["road", "vehicle"], **fast),
+            "route": RT.task_and_config("tiny", **fast),
+            "redlight": RL.task_and_config("tiny", **fast)}
+    paths = {}
+    for name, (task, cfg) in runs.items():
+        train(task, cfg, data, out / name, progress=False)
+        paths[name] = str(out / name)
+    return paths
+
+
+def _models(models):
+    return {k: models[k] for k in P.KINDS}
+
+
+# -------------------------------------------------------------------------------------------------
+# the pipelines' stacks
+# -------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("spec", PIPES)
+def test_model_backed_pipeline_gives_the_stack_the_agent_expects(spec, models):
+    env = RoachEnv(**TINY, obs=spec, models=_models(models))
+    pipe = Pipeline(spec)
+    obs, _ = env.reset(seed=0)
+    assert env.perception is not None and env.perception.needs == pipe.model_kinds
+    assert obs["bev"].shape == (pipe.n_channels, 48, 48)
+    assert env.observation_space["bev"].shape == obs["bev"].shape
+    assert env.observation_space.contains(obs)
+    for _ in range(2):
+        obs, *_ = env.step(np.array([0.3, 0.0], np.float32))
+        assert env.observation_space.contains(obs)
+    names = pipe.channel_names
+    check_compatible(GT_EQUIVALENT[spec], spec)          # same meanings as the ground truth
+    assert names == Pipeline(GT_EQUIVALENT[spec]).channel_names
+    bev = obs["bev"]
+    predicted = {"pred_road_lane": ("road", "lane"), "pred_route": ("route",),
+                 "pred_tl_binary": ("tl_binary",)}
+    for step in spec.split("+"):
+        for ch in predicted[step]:
+            assert set(np.unique(bev[names.index(ch)]).tolist()) <= {0, 255}, ch
+    if "pred_tl_binary" in spec:
+        tl = bev[names.index("tl_binary")]
+        assert tl.min() == tl.max()                        # one flag for the whole channel
+
+
+def test_pred_route_alone_reads_the_ground_truth_road_and_lane(models, monkeypatch):
+    env = RoachEnv(**TINY, obs="pred_route", models=_models(models))
+    seen = {}
+    real = env.perception.route
+
+    def spy(road, lane):
+        seen["road"], seen["lane"] = road.copy(), lane.copy()
+        return real(road, lane)
+    monkeypatch.setattr(env.perception, "route", spy)
+    obs, _ = env.reset(seed=1)
+    stack = env.history.stack()                            # the privileged 15-channel stack
+    assert np.array_equal(seen["road"], stack[0]) and seen["road"].any()
+    assert np.array_equal(seen["lane"], stack[2])          # 1.0 solid, 120/255 broken
+    assert set(np.unique(obs["bev"][1]).tolist()) <= {0, 255}
+    np.testing.assert_array_equal(obs["bev"][0], (stack[0] * 255).astype(np.uint8))
+
+
+def test_check_env_passes_with_predictions(models):
+    from gymnasium.utils.env_checker import check_env
+    env = RoachEnv(**TINY, obs="pred_road_lane+pred_tl_binary", models=_models(models))
+    check_env(env, skip_render_check=True)
+
+
+# -------------------------------------------------------------------------------------------------
+# refusals before the episode
+# -------------------------------------------------------------------------------------------------
+def test_missing_checkpoint_fails_at_construction_with_the_path(models, tmp_path):
+    nope = tmp_path / "no-such-run"
+    for spec, kind, cmd in (("pred_road_lane", "simplebev", "bevkit train simplebev"),
+                            ("pred_route", "route", "bevkit train route"),
+                            ("pred_tl_binary", "redlight", "bevkit train redlight")):
+        with pytest.raises(BevkitError) as e:
+            RoachEnv(**TINY, obs=spec, models={**_models(models), kind: str(nope)})
+        msg = str(e.value)
+        assert "\n" not in msg and str(nope) in msg and cmd in msg
+        assert f"--models {kind}=PATH" in msg
+        with pytest.raises(BevkitError, match="does not exist"):
+            Pipeline(spec).check_available({kind: str(nope)}, "tiny")
+    # a folder without a trained model, and the environment variable
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BevkitError, match="no best.json"):
+        Pipeline("pred_road_lane").check_available({"simplebev": str(tmp_path / "empty")})
+    os_env = {P.ENV_VAR: f"simplebev={nope}"}
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in os_env.items():
+            mp.setenv(k, v)
+        with pytest.raises(BevkitError, match="no-such-run"):
+            RoachEnv(**TINY, obs="pred_road_lane")
+        assert P.resolve_models()["simplebev"] == str(nope)
+        assert P.resolve_models({"simplebev": models["simplebev"]})["simplebev"] == \
+            models["simplebev"]
+    with pytest.raises(BevkitError, match="KIND=PATH"):
+        P.parse_models("segmenter=x")
+
+
+def test_wrong_classes_sizes_and_weights_are_refused(models, tmp_path):
+    with pytest.raises(BevkitError, match=r"predicts road,vehicle, not road and lane.*"
+                                          r"--classes road,lane"):
+        RoachEnv(**TINY, obs="pred_road_lane", models={"simplebev": models["simplebev_rv"]})
+    # tiny checkpoints in a cpu env: 48 px BEV vs 96 px, 64x32 front camera vs 160x80
+    for spec, word in (("pred_road_lane", "48 px"), ("pred_route", "48 px"),
+                       ("pred_tl_binary", "64x32")):
+        with pytest.raises(BevkitError, match=word) as e:
+            Pipeline(spec).check_available(_models(models), "cpu")
+        assert "\n" not in str(e.value)
+    # weights that do not load are refused at construction too
+    bad = tmp_path / "bad"
+    shutil.copytree(models["simplebev"], bad)
+    (bad / "best.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(BevkitError, match="corrupt"):
+        RoachEnv(**TINY, obs="pred_road_lane", models={"simplebev": str(bad)})
+    # a pipeline step whose input an earlier step removed
+    with pytest.raises(BevkitError, match="put 'pred_route' before"):
+        Pipeline("no_road_lane+pred_route")
+    assert Pipeline("pred_route+no_road_lane").n_channels == 13
+
+
+# -------------------------------------------------------------------------------------------------
+# latency and preprocessing
+# -------------------------------------------------------------------------------------------------
+def test_latency_is_recorded_per_step_and_model(models):
+    env = RoachEnv(**TINY, obs="pred_road_lane+pred_route+pred_tl_binary",
+                   models=_models(models))
+    env.reset(seed=2)
+    for _ in range(3):
+        env.step(np.zeros(2, np.float32))
+    per = env.perception
+    assert per.steps == 4
+    ms = per.mean_ms()
+    assert set(ms) == {"render", "simplebev", "route", "redlight", "total"}
+    assert all(v > 0 for v in ms.values())
+    assert ms["total"] == pytest.approx(sum(v for k, v in ms.items() if k != "total"))
+    assert set(P.Perception(["redlight"], env.cfg, _models(models)).mean_ms()) == \
+        {"render", "redlight", "total"}
+    d = per.describe()
+    assert d["simplebev"]["metric"] == "miou" and d["redlight"]["metric"] == "f1"
+    assert d["route"]["path"] == models["route"]
+
+
+def test_in_loop_cameras_equal_the_dataset_decode_of_the_recorded_frame(models, data):
+    from bevkit.render.camera import default_rig
+    from bevkit.render.scene import CameraRenderer
+    env = RoachEnv(**TINY, obs="pred_road_lane+pred_tl_binary", models=_models(models))
+    env.reset(seed=4)
+    per = env.perception
+    got = per.camera_images("simplebev")                   # (3, 3, 32, 64)
+    got_front = per.camera_images("redlight")              # (1, 3, 32, 64)
+    # the collector's way: a fresh renderer per episode seeded with the world seed, JPEG 92
+    w = env.world
+    imgs = CameraRenderer(w.town, default_rig(), seed=w.seed).render(env._snap, w.weather)
+    q = CollectConfig().jpeg_quality
+    for size, fast_size in (((64, 32), False), ((160, 80), True)):
+        ds = BevDataset(data, "all", preset="tiny", fields=("cameras",), camera_size=size,
+                        fast_decode=True)
+        want = np.stack([ds._decode(encode_jpeg(imgs[n], q)) for n in per.rig.names])
+        mine = np.stack([P.decode_camera(encode_jpeg(imgs[n], q), size, (160, 320))
+                         for n in per.rig.names])
+        assert np.array_equal(mine, want)                  # full decode + INTER_AREA / reduced
+        if size == (64, 32):
+            assert np.array_equal(got, want.transpose(0, 3, 1, 2))
+            assert np.array_equal(got_front[0], want[1].transpose(2, 0, 1))
+    # and the recorded JPEG of a dataset frame decodes the same both ways
+    import pyarrow.parquet as pq
+    shard = sorted(data.glob("data/*/*.parquet"))[0]
+    jpg = pq.read_table(shard, columns=["cam_front"]).column("cam_front")[0].as_py()
+    ds = BevDataset(data, "all", preset="cpu", fields=("cameras",), fast_decode=True)
+    assert np.array_equal(P.decode_camera(jpg, (160, 80), (160, 320)), ds._decode(jpg))
+
+
+# -------------------------------------------------------------------------------------------------
+# the harness
+# -------------------------------------------------------------------------------------------------
+def test_eval_drive_reports_models_and_perception_latency(models, tmp_path, monkeypatch, capsys):
+    from bevkit.agents import save_agent
+    from bevkit.cli import main
+    from bevkit.eval import drive
+    from bevkit.models.roach_policy import RoachPolicy
+    torch.manual_seed(0)
+    save_agent(tmp_path / "agent", RoachPolicy(15, 48, 6),
+               {"name": "toy", "obs": "privileged", "preset": "tiny", "env_preset": "tiny",
+                "seed": 0})
+    # 1-second episodes (the episode dict travels to the worker processes)
+    monkeypatch.setitem(drive._SIZES, "-tiny", (("Town01", "Town02"), 1, 1.0, (60.0, 100.0)))
+    arg = ",".join(f"{k}={v}" for k, v in _models(models).items())
+    rc = main(["eval", "drive", "--agent", str(tmp_path / "agent"), "--suite", "endless-tiny",
+               "--obs", "pred_road_lane+pred_route", "--models", arg, "--workers", "2",
+               "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    assert len(res["episodes"]) == 2 and res["workers"] == 2
+    assert set(res["models"]) == {"simplebev", "route"}
+    assert res["models"]["simplebev"]["path"] == models["simplebev"]
+    assert res["models"]["simplebev"]["metric"] == "miou"
+    assert isinstance(res["models"]["route"]["value"], float)
+    ms = res["perception_ms"]
+    assert set(ms) == {"render", "simplebev", "route", "total"} and ms["total"] > 0
+    assert all(e["perception_ms"]["simplebev"] > 0 for e in res["episodes"])
+    # refused before any episode runs
+    with pytest.raises(BevkitError, match="does not exist"):
+        drive.evaluate(str(tmp_path / "agent"), "endless-tiny", obs="pred_road_lane",
+                       models={"simplebev": str(tmp_path / "none")}, progress=False)
