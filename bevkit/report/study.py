@@ -211,17 +211,15 @@ def write_report(root: Path, preset: str = "cpu") -> str:
     parts += ["", "## Perception (offline, validation split)", "",
               iou_table(iou4, THESIS_41, "Table 4.1: SimpleBEV, 4 classes"),
               iou_table(iou2, THESIS_42, "Table 4.2: SimpleBEV, 2 classes")]
-    parts += ["### Route model", ""]
-    if route:
-        parts.append(route.get("table") or json.dumps({k: route[k] for k in route
-                                                       if k in ("iou", "junction", "other")}))
-    else:
-        parts.append("not run")
-    parts += ["", "### Red-light classifier", ""]
-    if red:
-        parts.append(red.get("table") or "see redlight/redlight_val.json")
-    else:
-        parts.append("not run")
+    for title, res, md in (("Route model", route, root / "route" / "route_val.md"),
+                           ("Red-light classifier", red, root / "redlight" / "redlight_val.md")):
+        parts += [f"### {title}", ""]
+        if res is None:
+            parts.append("not run")
+        else:    # the evaluation's own table (bevkit eval route / redlight)
+            parts.append(md.read_text().strip() if md.is_file() else
+                         f"see {md.with_suffix('.json').relative_to(root)}")
+        parts.append("")
     parts += ["", "## Closed loop", "",
               "Suite scores are means over the suite's episodes per agent, then mean +- sample "
               "std over agents (seeds).", ""]
