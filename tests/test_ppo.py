@@ -200,7 +200,13 @@ def test_env_expert_action_is_the_autopilots_and_drives():
 
 
 class ExpertToyTask(ToyTask):
-    """ToyTask with the optimal action as the expert's label in the info."""
+    """ToyTask with the optimal action as the expert's label in the info (and the cue in the
+    4th measurement: the warm start randomises the first three, the previous controls)."""
+
+    def _obs(self):
+        o = super()._obs()
+        o["measurements"][3], o["measurements"][0] = o["measurements"][0], 0.0
+        return o
 
     def reset(self, *, seed=None, options=None):
         o, info = super().reset(seed=seed, options=options)
@@ -228,7 +234,7 @@ def test_imitation_warm_start_learns_the_experts_action():
     for target, level in ((0.6, 255), (-0.6, 0)):
         bev = torch.full((1, 15, 48, 48), level, dtype=torch.uint8)
         meas = torch.zeros(1, 6)
-        meas[0, 0] = 1.0 if target > 0 else -1.0
+        meas[0, 3] = 1.0 if target > 0 else -1.0
         a, _, _ = policy.act(bev, meas, deterministic=True)
         assert abs(float(a[0, 0]) - target) < 0.15, (target, a)
         assert abs(float(a[0, 1])) < 0.15

@@ -30,11 +30,14 @@ state is labelled with the autopilot's action (``RoachEnv(expert=True)`` puts it
 and after each round the policy is fitted to all labels so far for ``bc_epochs`` passes:
 KL(target || policy) per action dimension, where the target is the Beta whose mode is the
 expert's x = (a + 1) / 2 (clamped to [0.01, 0.99]) and whose concentration alpha + beta is
-``bc_concentration``, plus the value loss on the rounds' discounted returns, so PPO starts from a
+``bc_concentration``, plus the value loss on the rounds' discounted returns (scaled by their variance), so PPO starts from a
 driver and a critic. Why not the plain log-likelihood of x: with deterministic labels its optimum
 is an infinitely peaked Beta, and on the way one concentration is driven into softplus's flat
 region (alpha or beta stuck at 1, where the mode sits at an end of the range); the KL to a
-fixed-width target has its optimum at the target and keeps both above 1. ``bc_coef > 0`` keeps
+fixed-width target has its optimum at the target and keeps both above 1. The measurement
+vector holds the previous step's controls, which in the expert's own driving predict its next
+action almost perfectly; a policy that learns to copy them never leaves a stop ("copycat"), so
+half of the imitation samples get random controls in the measurements. ``bc_coef > 0`` keeps
 that KL in the PPO loss. The warm start's environment
 steps and time count in the run's budget and are reported (``state["bc"]``).
 
@@ -113,10 +116,12 @@ PRESETS = {
     "paper": PPOConfig(preset="paper", n_envs=6, n_steps=2048, batch_size=256, n_epochs=20,
                        lr=1e-5, target_kl=0.01, total_steps=10_000_000, vector="async",
                        torch_threads=4, eval_every=20, eval_episodes=4, eval_steps=3000),
-    # 2 cores, under an hour: short rollouts, few epochs, a larger lr with a looser KL target
-    "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=2e-4,
-                     target_kl=0.02, total_steps=3_000_000, max_minutes=50.0, vector="sync",
-                     torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600),
+    # 2 cores, under an hour: an imitation warm start (DAgger, 24k labelled steps) gives PPO a
+    # driver to improve; then short rollouts, few epochs, a gentler lr that keeps it
+    "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=1e-4,
+                     target_kl=0.02, total_steps=3_000_000, max_minutes=60.0, vector="sync",
+                     torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600,
+                     bc_steps=24_000, bc_rounds=3, bc_epochs=8, bc_lr=1e-3),
     "tiny": PPOConfig(preset="tiny", n_envs=2, n_steps=64, batch_size=64, n_epochs=2, lr=3e-4,
                       target_kl=0.05, total_steps=256, max_minutes=0.0, vector="sync",
                       torch_threads=1, eval_every=0, eval_episodes=1, eval_steps=50),
@@ -319,6 +324,9 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
             g = rew[t] + ppo.gamma * (1.0 - done[t]) * g
             ret[t] = g
         D_ret[start:n] = ret.reshape(-1)
+        # returns reach ~1 / (1 - gamma) = 100: a raw value loss would outweigh the imitation
+        # loss a hundredfold in the shared trunk; scaled by the returns' variance it is O(1)
+        ret_var = float(D_ret[:n].var().clamp(min=1.0))
         # fit the policy to every label so far
         policy.train()
         losses = []
@@ -326,10 +334,18 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
             perm = torch.randperm(n)
             for s0 in range(0, n, ppo.batch_size):
                 mb = perm[s0:s0 + ppo.batch_size]
-                dist, value = policy.dist(D_bev[mb], D_meas[mb])
+                meas = D_meas[mb].clone()
+                # the measurements hold the previous step's controls, which predict the expert's
+                # next action almost perfectly in its own driving (a policy that copies them
+                # never starts from a stop); half the samples get random ones instead
+                drop = torch.rand(len(mb)) < 0.5
+                meas[drop, 0] = torch.rand(int(drop.sum()))              # throttle [0, 1]
+                meas[drop, 1] = torch.rand(int(drop.sum())) * 2 - 1      # steer [-1, 1]
+                meas[drop, 2] = torch.rand(int(drop.sum()))              # brake [0, 1]
+                dist, value = policy.dist(D_bev[mb], meas)
                 nll = imitation_loss(dist, D_x[mb], ppo.bc_concentration)
                 v_loss = 0.5 * ((value - D_ret[mb]) ** 2).mean()
-                loss = nll + ppo.vf_coef * v_loss
+                loss = nll + ppo.vf_coef * v_loss / ret_var
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), ppo.max_grad_norm)
