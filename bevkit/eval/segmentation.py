@@ -55,8 +55,9 @@ def example_figure(rows, classes, scale: int = 2) -> np.ndarray:
                        (int(round(cam.shape[1] * S / cam.shape[0])), S))
         g = cv2.resize(paint(gt, classes), (S, S), interpolation=cv2.INTER_NEAREST)
         p = cv2.resize(paint(prob, classes), (S, S), interpolation=cv2.INTER_NEAREST)
-        out.append(np.concatenate([c, np.full((S, 4, 3), 255, np.uint8), g,
-                                   np.full((S, 4, 3), 255, np.uint8), p], 1))
+        row = np.concatenate([c, np.full((S, 4, 3), 255, np.uint8), g,
+                              np.full((S, 4, 3), 255, np.uint8), p], 1)
+        out.append(np.concatenate([row, np.full((4, row.shape[1], 3), 255, np.uint8)], 0))
     head = np.full((22, out[0].shape[1], 3), 255, np.uint8)
     for x, text in ((4, "front camera"), (out[0].shape[1] - 2 * (S + 4) + 4, "ground truth"),
                     (out[0].shape[1] - S + 4, "prediction")):
