@@ -57,12 +57,13 @@ PRESETS = {
                          schedule="constant",
                          max_steps=math.ceil(PAPER_EPOCHS * PAPER_TRAIN_FRAMES / PAPER_BATCH),
                          val_every=5000, val_frames=4000, num_workers=4, threads=8),
-    # cpu: measured on the 2-core machine with two other training jobs running: a train step
-    # of 16 takes ~0.5 s at 1 thread (the dataset read is ~0.6 ms a frame), so 4500 steps
-    # (72k samples, ~2.2 epochs of the 32,400-frame cpu dataset) take ~38 min; the 44-minute
-    # guard stops it in time on a busier machine (constant lr: any stop is a clean stop).
+    # cpu: measured on the 2-core machine at 1 thread: a train step of 16 takes ~0.5 s with
+    # two other jobs running and ~0.67 s with three (the dataset read is ~0.6 ms a frame).
+    # The reported run (four jobs on the two cores) did 3955 steps (63k samples, 1.95 epochs
+    # of the 32,400-frame cpu dataset, 23.9 samples/s) in its 44-minute guard; 4000 steps
+    # take ~35 min with fewer jobs. Constant lr: a stop by the guard is a clean stop.
     "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adam", lr=1e-3,
-                       schedule="constant", max_steps=4500, max_minutes=44, val_every=500,
+                       schedule="constant", max_steps=4000, max_minutes=44, val_every=500,
                        val_frames=600, threads=1),
     "tiny": TrainConfig(preset="tiny", batch_size=4, optimizer="adam", lr=1e-3,
                         schedule="constant", max_steps=12, val_every=6, val_frames=8,
