@@ -1,0 +1,48 @@
+"""The study plan (`bevkit study`, tools/reproduce.sh, the quickstart): steps and resumption."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from bevkit.study import AGENT_EXPERIMENTS, PRESETS, StudyConfig, plan, run
+
+
+def test_cpu_plan_has_every_thesis_experiment():
+    steps = {s.name: s for s in plan(PRESETS["cpu"])}
+    for name in ("collect", "train-simplebev-4c", "train-simplebev-2c", "train-route",
+                 "train-redlight", "report"):
+        assert name in steps
+    for s in (0, 1, 2):
+        assert steps[f"train-roach-cpu-s{s}"].argv[-2:] == ["--minutes", "60.0"]
+        assert f"drive-pred_road_lane-roach-cpu-s{s}" in steps
+    for exp in AGENT_EXPERIMENTS:
+        assert any(n.startswith(f"drive-{exp}-") for n in steps), exp
+    # the predicted-route agent: one seed, twice the budget (Table 4.5)
+    pr = [s for n, s in steps.items() if n.startswith("train-pred-route")]
+    assert len(pr) == 1 and pr[0].argv[-2:] == ["--minutes", "120.0"]
+    # closed-loop results land where `bevkit report` looks for them
+    assert steps["drive-privileged-roach-cpu-s0"].stdout == "reports/cpu/drive/privileged/" \
+                                                            "roach-cpu-s0.json"
+
+
+def test_shortened_tiny_study_runs_reports_and_skips_finished_steps(tmp_path):
+    cfg = dataclasses.replace(PRESETS["tiny"], data=str(tmp_path / "data"),
+                              runs=str(tmp_path / "runs"), out=str(tmp_path / "out"),
+                              episodes=6, episode_s=4.0)
+    only = ["collect", "dataset-info", "train-simplebev-2c", "eval-simplebev-2c", "report"]
+    logs = []
+    first = run(cfg, only=only, log=logs.append)
+    assert [r["step"] for r in first] == only and not any(r.get("skipped") for r in first)
+    report = (tmp_path / "out" / "README.md").read_text()
+    assert "Table 4.2: SimpleBEV, 2 classes" in report and "| road | 0.924 |" in report
+    info = json.loads((tmp_path / "out" / "dataset.json").read_text())
+    assert info["episodes"] == 6
+    again = run(cfg, only=only, log=logs.append)
+    assert all(r.get("skipped") for r in again)
+    assert any("step times" in line for line in logs)
+
+
+def test_study_config_defaults_follow_the_preset():
+    c = StudyConfig(preset="tiny")
+    assert (c.data, c.runs, c.out) == ("datasets/tiny", "runs/study-tiny", "reports/tiny")
