@@ -125,7 +125,7 @@ def iou_table(res: dict | None, thesis: dict, title: str) -> str:
 
 def drive_table(table: str, drive: dict) -> str:
     lines = [f"### {TABLE_TITLES[table]}", "",
-             "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | agents (seeds) |",
+             "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | agents (seeds, episodes) |",
              "|---|---|---|---|---|---|---|---|"]
     for exp, (label, thesis, tables) in EXPERIMENTS.items():
         if table not in tables:
@@ -133,7 +133,8 @@ def drive_table(table: str, drive: dict) -> str:
         th = list(thesis) + [None] * (3 - len(thesis))
         rows = drive.get(exp, [])
         cells = [fmt(*mean_std([r["mean"][k] for r in rows])) for k in ("DS", "RC", "IS")]
-        names = ", ".join(r.get("agent", "?") for r in rows) or "-"
+        names = ", ".join(f"{r.get('agent', '?')} ({len(r.get('episodes', []))} ep)"
+                          if "episodes" in r else r.get("agent", "?") for r in rows) or "-"
         lines.append(f"| {label} | {_thesis(th[0])} | {_thesis(th[1])} | {_thesis(th[2])} | "
                      + " | ".join(cells) + f" | {names} |")
     return "\n".join(lines) + "\n"
