@@ -162,7 +162,9 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
         fp = [int(k) for k in np.flatnonzero((y == 0) & pred) if k not in show]
         pos = [int(k) for k in np.flatnonzero(y == 1) if k not in show]
         k_wrong = max(1, examples // 2)
-        picks = show + fn[:k_wrong] + fp[:k_wrong]
+        fn = [fn[i] for i in val_subset(len(fn), k_wrong)] if fn else []    # spread over
+        fp = [fp[i] for i in val_subset(len(fp), k_wrong)] if fp else []    # the split
+        picks = show + fn + fp
         if not fn and not fp and pos:          # all right: show a red-light frame instead
             picks.append(pos[len(pos) // 2])
         rows = []

@@ -271,7 +271,13 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
         show = [int(k) for k in val_subset(len(idx), examples)]
         finite = np.flatnonzero(np.isfinite(frame_iou))
         worst = finite[np.argsort(frame_iou[finite], kind="stable")]
-        worst = [int(k) for k in worst if k not in show][:max(1, examples // 2)]
+        chosen = []                 # the worst frames, at least 50 frames apart
+        for k in worst:
+            if len(chosen) >= max(1, examples // 2):
+                break
+            if k not in show and all(abs(int(k) - c) >= 50 for c in chosen):
+                chosen.append(int(k))
+        worst = chosen
         rows = []
         picks = show + worst
         batch = torch.utils.data.default_collate([ds[idx[k]] for k in picks])

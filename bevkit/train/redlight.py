@@ -53,12 +53,13 @@ PRESETS = {
     "paper": TrainConfig(preset="paper", batch_size=32, optimizer="adamw", lr=1e-3,
                          schedule="onecycle", weight_decay=1e-2, max_steps=60_000,
                          val_every=2000, val_frames=4000, num_workers=4, threads=8),
-    # cpu: resnet18 at 160x80, measured on the shared 2-core machine (two other training jobs
-    # running) at 1 thread: ~1.1 s per step of 16 (the front-camera read is ~0.9 ms a frame).
-    # 1600 steps (25.6k samples, ~0.8 epoch) fit the OneCycle schedule in ~35-40 min with
-    # up to four jobs sharing the two cores; the 44-minute guard stops it on a busier one.
+    # cpu: resnet18 at 160x80, measured on the shared 2-core machine at 1 thread: ~1.1 s per
+    # step of 16 with two other jobs running, ~1.3 s with three (the front-camera read is
+    # ~0.9 ms a frame). The reported run did its 2000 steps (32k samples, ~1 epoch) in 26.8 min
+    # (19.9 samples/s, two to three other jobs); a 1600-step run with three other jobs took
+    # 36.7 min. With more load the 44-minute guard stops it before the OneCycle ends.
     "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adamw", lr=1e-3,
-                       schedule="onecycle", weight_decay=1e-2, max_steps=1600, max_minutes=44,
+                       schedule="onecycle", weight_decay=1e-2, max_steps=2000, max_minutes=44,
                        val_every=300, val_frames=600, threads=1),
     "tiny": TrainConfig(preset="tiny", batch_size=4, optimizer="adamw", lr=2e-3,
                         schedule="onecycle", max_steps=12, val_every=6, val_frames=8,
