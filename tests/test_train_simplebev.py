@@ -226,3 +226,20 @@ def test_one_cycle_schedule_shape():
     up = [one_cycle(p, 0.1) for p in np.linspace(0, 0.1, 11)]
     down = [one_cycle(p, 0.1) for p in np.linspace(0.1, 1, 11)]
     assert np.all(np.diff(up) > 0) and np.all(np.diff(down) < 0)
+
+
+def test_windowed_sampler_mixes_row_groups_and_covers_the_epoch(dataset):
+    from bevkit.data.dataset import BevDataset, RowGroupShuffleSampler
+    ds = BevDataset(dataset, "all", preset="tiny", fields=("masks",))
+    groups = ds.row_groups()
+    assert len(groups) >= 4
+    group_of = {int(i): g for g, idx in enumerate(groups) for i in idx}
+    one = list(RowGroupShuffleSampler(ds, seed=3, window=1))
+    many = list(RowGroupShuffleSampler(ds, seed=3, window=len(groups)))
+    assert sorted(one) == sorted(many) == list(range(len(ds)))      # every frame once
+    # window 1: runs of one group; a whole-epoch window: the first 8 come from several groups
+    assert len({group_of[i] for i in one[:len(groups[0])]}) == 1
+    assert len({group_of[i] for i in many[:8]}) >= 3
+    s = RowGroupShuffleSampler(ds, seed=3, window=2)
+    s.set_epoch(1)
+    assert list(s) != list(RowGroupShuffleSampler(ds, seed=3, window=2))   # new epoch order

@@ -324,12 +324,17 @@ class BevDataset(Dataset):
 
 class RowGroupShuffleSampler(Sampler):
     """Shuffles row groups, then the frames inside each: random order, cache-friendly reads.
-    Call `set_epoch(k)` for a new order each epoch."""
+    With ``window`` = W > 1 the shuffled groups are taken W at a time and the frames of those W
+    groups are shuffled together, so consecutive samples (one batch) come from W places instead
+    of a few seconds of one episode; give the dataset ``cache_row_groups >= W`` to read each
+    group once. Call `set_epoch(k)` for a new order each epoch."""
 
-    def __init__(self, dataset: BevDataset, shuffle: bool = True, seed: int = 0):
+    def __init__(self, dataset: BevDataset, shuffle: bool = True, seed: int = 0,
+                 window: int = 1):
         self.groups = dataset.row_groups()
         self.shuffle = shuffle
         self.seed = int(seed)
+        self.window = max(1, int(window))
         self.epoch = 0
 
     def set_epoch(self, epoch: int):
@@ -344,8 +349,14 @@ class RowGroupShuffleSampler(Sampler):
                 yield from g.tolist()
             return
         rng = np.random.default_rng([self.seed, self.epoch])
-        for gi in rng.permutation(len(self.groups)):
-            yield from rng.permutation(self.groups[gi]).tolist()
+        order = rng.permutation(len(self.groups))
+        if self.window == 1:
+            for gi in order:
+                yield from rng.permutation(self.groups[gi]).tolist()
+            return
+        for k in range(0, len(order), self.window):
+            block = np.concatenate([self.groups[gi] for gi in order[k:k + self.window]])
+            yield from rng.permutation(block).tolist()
 
 
 __all__ = ["BevDataset", "RowGroupShuffleSampler", "pool_layers", "read_meta", "read_episodes",

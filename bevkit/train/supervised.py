@@ -10,6 +10,9 @@ augments, computes the loss and accumulates the validation metric; the loop does
   (training stops at the budget with a cooled-down model, not mid-cycle at a high rate);
 - validation every ``val_every`` steps on a fixed, evenly spaced subset of the val split
   (``val_frames``); the best checkpoint by the task's metric (mIoU, route IoU, F1) is kept;
+- batches: `RowGroupShuffleSampler` with ``shuffle_window`` = 32 shuffles the frames of 32
+  random row groups together (a row group is ~6 s of one episode), so a batch mixes places,
+  towns and weathers while each group is still read once (the reader caches the window);
 - resume: ``last.pt`` holds model, optimiser, step, elapsed time, RNG states and the curve; the
   sampler order is a pure function of (seed, epoch), so a resumed run skips exactly the batches
   it had consumed and sees the same data in the same order;
@@ -60,6 +63,7 @@ class TrainConfig:
     val_every: int = 250
     val_frames: int = 300             # evenly spaced val frames used during training
     augment: bool = True
+    shuffle_window: int = 32          # row groups whose frames are shuffled together
     num_workers: int = 0
     threads: int = 2
     seed: int = 0
@@ -203,7 +207,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.set_num_threads(max(1, cfg.threads))
     kw = task.dataset_kwargs()
-    train_ds = BevDataset(data, "train", preset=cfg.preset, **kw)
+    train_ds = BevDataset(data, "train", preset=cfg.preset,
+                          cache_row_groups=max(3, cfg.shuffle_window + 1), **kw)
     val_ds = BevDataset(data, "val", preset=cfg.preset, **kw)
     if len(train_ds) == 0:
         raise BevkitError(f"{data}: the train split is empty; collect more episodes")
@@ -252,7 +257,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     (out / "train.json").write_text(json.dumps({**run, "git_revision": git_revision()},
                                                indent=2, sort_keys=True))
 
-    base_sampler = RowGroupShuffleSampler(train_ds, shuffle=True, seed=cfg.seed)
+    base_sampler = RowGroupShuffleSampler(train_ds, shuffle=True, seed=cfg.seed,
+                                          window=cfg.shuffle_window)
     budget_s = cfg.max_minutes * 60.0 if cfg.max_minutes > 0 else math.inf
     t0, elapsed0 = time.perf_counter(), state["elapsed_s"]
 
