@@ -238,3 +238,20 @@ def test_imitation_warm_start_learns_the_experts_action():
         a, _, _ = policy.act(bev, meas, deterministic=True)
         assert abs(float(a[0, 0]) - target) < 0.15, (target, a)
         assert abs(float(a[0, 1])) < 0.15
+
+
+def test_train_with_warm_start_keeps_the_imitation_agent_and_resumes_without_redoing_it(
+        tmp_path):
+    torch.set_num_threads(1)
+    ppo = get_ppo_config("tiny", bc_steps=128, bc_rounds=1, bc_epochs=1, total_steps=128,
+                         towns=("Town01",))
+    out = tmp_path / "ws"
+    train(ppo, seed=0, out=out, progress=False)
+    assert (out / "agent-warmstart" / "agent.json").is_file()
+    state = torch.load(out / "last.pt", weights_only=True)["state"]
+    assert state["bc"]["env_steps"] == 128 and state["global_step"] == 128
+    ppo.total_steps = 256
+    train(ppo, seed=0, out=out, progress=False)          # resumes: PPO only, no second warm start
+    state = torch.load(out / "last.pt", weights_only=True)["state"]
+    assert state["global_step"] == 256 and state["resumes"] == 1
+    assert len(state["bc"]["rounds"]) == 1

@@ -452,6 +452,10 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             print(f"after the warm start: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
                   f"IS {ev['IS']:.3f}", flush=True)
         state["elapsed_s"] += time.perf_counter() - t_bc      # the warm start counts
+        # the imitation-only policy, kept to compare with what PPO makes of it
+        save_agent(out / "agent-warmstart", policy, {**meta, "training": {
+            "global_step": 0, "bc": state["bc"], "elapsed_s": state["elapsed_s"]},
+            "last_eval": state["evals"][-1] if state["evals"] else None})
     ep_ret = np.zeros(N)
     ep_len = np.zeros(N, np.int64)
     recent: list[float] = [c["ep_return"] for c in state["curve"][-20:]]
