@@ -17,12 +17,13 @@ frames, then misclassified ones, false negatives and false positives).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
+
+from bevkit.train.supervised import write_outputs
 
 from bevkit import BevkitError
 from bevkit.models import redlight as rl
@@ -176,9 +177,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
             rows.append((item["cameras"][0].permute(1, 2, 0).numpy(), y[k], float(s[k]), cap))
         scale = max(1, 320 // cfg.image_width)
         cv2.imwrite(str(out / f"{stem}.png"), example_figure(rows, scale))
-    (out / f"{stem}.json").write_text(json.dumps(
-        {k: v for k, v in result.items() if k != "table"}, indent=2))
-    (out / f"{stem}.md").write_text(result["table"])
+    write_outputs(out, stem, result)
     return result
 
 

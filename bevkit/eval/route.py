@@ -27,12 +27,13 @@ the names carry a ``_predmasks`` suffix so the ground-truth evaluation is not ov
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
+
+from bevkit.train.supervised import write_outputs
 import torch.nn.functional as F
 
 from bevkit import BevkitError
@@ -292,9 +293,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
             rows.append((inputs[b].cpu().numpy(), wp[b].cpu().numpy(),
                          target[b, 0].cpu().numpy(), prob[b, 0].cpu().numpy(), cap))
         cv2.imwrite(str(out / f"{stem}.png"), example_figure(rows, model.cfg.px_per_m))
-    (out / f"{stem}.json").write_text(json.dumps(
-        {k: v for k, v in result.items() if k != "table"}, indent=2))
-    (out / f"{stem}.md").write_text(result["table"])
+    write_outputs(out, stem, result)
     return result
 
 

@@ -7,7 +7,6 @@ and prediction for a few evenly spaced frames).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -15,6 +14,7 @@ import numpy as np
 import torch
 
 from bevkit.eval.iou import IoUStats
+from bevkit.train.supervised import write_outputs
 
 # thesis Tables 4.1 (4 classes) and 4.2 (2 classes), val IoU
 THESIS_IOU = {
@@ -130,9 +130,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     result["table"] = table(result)
     out = Path(out) if out else folder
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"iou_{split}.json").write_text(json.dumps(
-        {k: v for k, v in result.items() if k != "table"}, indent=2))
-    (out / f"iou_{split}.md").write_text(result["table"])
+    write_outputs(out, f"iou_{split}", result)
     if rows:
         cv2.imwrite(str(out / f"iou_{split}.png"), example_figure(rows, cfg.classes))
     return result

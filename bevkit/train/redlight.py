@@ -213,7 +213,7 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     or one whose input shape (3, H, W) differs from ``input_shape``, is refused; with a dataset
     ``meta`` the dataset must record the front camera."""
     from bevkit.models.checkpoint import check_spec
-    from bevkit.train.supervised import load_state, read_record
+    from bevkit.train.supervised import load_weights, read_record
     folder, rec = read_record(run, "redlight")
     who = f"red-light checkpoint {folder}"
     spec = rec.get("model_spec") or {}
@@ -226,11 +226,7 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
         if CAMERA not in names:
             raise BevkitError(f"{who} needs the camera '{CAMERA}'; the dataset has {list(names)}")
     model = rl.RedLightClassifier(replace(cfg, pretrained=None))
-    try:
-        model.load_state_dict(load_state(folder))
-    except RuntimeError as e:
-        raise BevkitError(f"{who}: the weights do not fit its recorded model config "
-                          f"({str(e).splitlines()[0]})") from None
+    load_weights(model, folder, who)
     return model.to(device).eval(), rec
 
 

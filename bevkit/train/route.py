@@ -162,7 +162,7 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     whose input shape differs from ``input_shape`` or whose BEV area differs from the dataset
     of ``meta`` is refused with a `BevkitError`."""
     from bevkit.models.checkpoint import check_spec
-    from bevkit.train.supervised import load_state, read_record
+    from bevkit.train.supervised import load_weights, read_record
     folder, rec = read_record(run, "route")
     who = f"route checkpoint {folder}"
     spec = rec.get("model_spec") or {}
@@ -172,11 +172,7 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     if meta is not None:
         check_area(cfg, meta, who)
     model = rt.RouteTransformer(cfg)
-    try:
-        model.load_state_dict(load_state(folder))
-    except RuntimeError as e:
-        raise BevkitError(f"{who}: the weights do not fit its recorded model config "
-                          f"({str(e).splitlines()[0]})") from None
+    load_weights(model, folder, who)
     return model.to(device).eval(), rec
 
 

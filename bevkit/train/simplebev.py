@@ -165,7 +165,7 @@ def load(run, meta: dict | None = None, classes=None, device="cpu"):
     """(model in eval mode, record) of a trained SimpleBEV run; with a dataset ``meta`` (and
     optionally the ``classes`` the caller needs) a mismatched checkpoint is refused."""
     from bevkit.models.checkpoint import check_spec
-    from bevkit.train.supervised import load_state, read_record
+    from bevkit.train.supervised import load_weights, read_record
     folder, rec = read_record(run, "simplebev")
     spec = rec["model_spec"]
     if meta is not None:
@@ -174,7 +174,7 @@ def load(run, meta: dict | None = None, classes=None, device="cpu"):
         check_spec(spec, {"classes": list(classes)}, f"SimpleBEV checkpoint {folder}")
     cfg = sb.SimpleBEVConfig.from_dict(rec["model_config"])
     model = sb.SimpleBEV(cfg, CameraRig.from_dict(spec["calibration"]))
-    model.load_state_dict(load_state(folder))
+    load_weights(model, folder, f"SimpleBEV checkpoint {folder}")
     return model.to(device).eval(), rec
 
 

@@ -432,9 +432,29 @@ def load_state(folder: Path) -> dict:
                           "retrain or restore it") from None
 
 
+def load_weights(model, folder: Path, who: str):
+    """Load ``folder/best.pt`` into ``model``; a clear error when the weights do not fit."""
+    try:
+        model.load_state_dict(load_state(Path(folder)))
+    except RuntimeError as e:
+        raise BevkitError(f"{who}: the weights do not fit its recorded model config "
+                          f"({str(e).splitlines()[0]})") from None
+    return model
+
+
+def write_outputs(out: Path, stem: str, result: dict) -> None:
+    """An evaluation's ``stem.json`` (the result without its table) and ``stem.md``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps(
+        {k: v for k, v in result.items() if k != "table"}, indent=2))
+    (out / f"{stem}.md").write_text(result["table"])
+
+
 def default_threads() -> int:
     return max(1, min(2, os.cpu_count() or 1))
 
 
 __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read_record",
-           "load_state", "dataset_fingerprint", "save_best", "write_curve"]
+           "load_state", "load_weights", "write_outputs", "dataset_fingerprint", "save_best",
+           "write_curve"]
