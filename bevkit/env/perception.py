@@ -198,7 +198,12 @@ def check_model(kind: str, path, cfg=None, pipeline: str = "") -> tuple[Path, di
 
 def describe(kind: str, folder, rec: dict) -> dict:
     """What the harness reports about a model: path and best.json metric."""
-    d = {"path": str(folder), "metric": rec.get("metric"), "value": rec.get("value"),
+    p = Path(folder).resolve()
+    try:                       # reported relative to the checkout: no machine paths in results
+        shown = str(p.relative_to(repo_root().resolve()))
+    except ValueError:
+        shown = str(folder)
+    d = {"path": shown, "metric": rec.get("metric"), "value": rec.get("value"),
          "step": rec.get("step"), "preset": rec.get("preset"),
          "dataset": rec.get("dataset"), "git_revision": rec.get("git_revision")}
     if kind == "simplebev":

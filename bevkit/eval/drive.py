@@ -209,7 +209,7 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     summary = summarise(results)
     summary["policy_ms_per_step"] = float(np.mean([r["policy_ms_per_step"] for r in results]))
     out = {"suite": suite, "suite_version": SUITE_VERSION, "suite_hash": suite_hash(suite),
-           "agent": agent.name, "agent_folder": ref, "obs": obs,
+           "agent": agent.name, "agent_folder": _portable(ref), "obs": obs,
            "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
            "wall_s": round(time.perf_counter() - t0, 1), "workers": workers}
     if used:
@@ -217,6 +217,20 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
         out["perception_ms"] = perception_mean(results)
     out["table"] = format_table(out)
     return out
+
+
+def _portable(path: str) -> str:
+    """A path for result files: relative to the package for shipped agents, else as given
+    (relative to the working directory when inside it), never this machine's absolute path."""
+    from bevkit.agents import AGENTS_DIR
+    p = Path(path).resolve()
+    for base, prefix in ((AGENTS_DIR, "bevkit/agents"), (Path.cwd().resolve(), "")):
+        try:
+            rel = p.relative_to(base)
+        except ValueError:
+            continue
+        return str(Path(prefix) / rel) if prefix else str(rel)
+    return Path(path).name
 
 
 def format_table(res: dict) -> str:
