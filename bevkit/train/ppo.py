@@ -121,7 +121,7 @@ PRESETS = {
     "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=1e-4,
                      target_kl=0.02, total_steps=3_000_000, max_minutes=60.0, vector="sync",
                      torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600,
-                     bc_steps=24_000, bc_rounds=3, bc_epochs=3, bc_lr=1e-3),
+                     bc_steps=24_000, bc_rounds=3, bc_epochs=3, bc_lr=1e-3, bc_coef=0.5),
     "tiny": PPOConfig(preset="tiny", n_envs=2, n_steps=64, batch_size=64, n_epochs=2, lr=3e-4,
                       target_kl=0.05, total_steps=256, max_minutes=0.0, vector="sync",
                       torch_threads=1, eval_every=0, eval_episodes=1, eval_steps=50),
