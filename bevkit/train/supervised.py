@@ -31,6 +31,7 @@ Run folder (``--out``)::
 
 from __future__ import annotations
 
+import abc
 import csv
 import dataclasses
 import hashlib
@@ -89,8 +90,9 @@ def git_revision() -> str:
 # -------------------------------------------------------------------------------------------------
 # the task interface
 # -------------------------------------------------------------------------------------------------
-class Task:
-    """What a perception model needs from the loop; see the three task modules."""
+class Task(abc.ABC):
+    """What a perception model needs from the loop; see the three task modules. Subclasses
+    define every abstract method."""
     name = "task"
     metric = "metric"                 # the validation figure the best checkpoint maximises
 
@@ -99,41 +101,49 @@ class Task:
         self.options = dict(options)
 
     # data
+    @abc.abstractmethod
     def dataset_kwargs(self) -> dict:
-        raise NotImplementedError
+        """(abstract)"""
 
     def check_data(self, meta: dict) -> None:
         """Raise a BevkitError if the dataset cannot serve this task."""
 
     # model
+    @abc.abstractmethod
     def build_model(self) -> torch.nn.Module:
-        raise NotImplementedError
+        """(abstract)"""
 
     def model_config(self, model) -> dict:
         return model.cfg.to_dict()
 
+    @abc.abstractmethod
     def model_spec(self, model, meta: dict) -> dict:
-        raise NotImplementedError
+        """(abstract)"""
 
     # steps
     def augment(self, batch: dict, rng: np.random.Generator) -> dict:
         return batch
 
+    @abc.abstractmethod
     def forward(self, model, batch: dict) -> torch.Tensor:
-        raise NotImplementedError
+        """(abstract)"""
 
+    @abc.abstractmethod
     def loss(self, out: torch.Tensor, batch: dict) -> torch.Tensor:
-        raise NotImplementedError
+        """(abstract)"""
 
     # validation: accumulate per batch, then reduce to a dict holding self.metric
+    @abc.abstractmethod
     def val_start(self):
-        raise NotImplementedError
+        """(abstract)"""
 
+    @abc.abstractmethod
     def val_update(self, acc, out: torch.Tensor, batch: dict):
-        raise NotImplementedError
+        """(abstract)"""
 
+    @abc.abstractmethod
     def val_result(self, acc) -> dict:
-        raise NotImplementedError
+        """(abstract)"""
 
 
 def _to(batch: dict, device) -> dict:
