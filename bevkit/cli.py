@@ -17,18 +17,97 @@ def _add_config_args(p: argparse.ArgumentParser):
                    metavar="SECTION.FIELD=VALUE", help="override a config field, repeatable")
 
 
+def _add_backend_args(p: argparse.ArgumentParser):
+    from bevkit.distributed import BACKENDS
+    p.add_argument("--backend", default="process", choices=BACKENDS,
+                   help="process: --workers local processes; ray: Ray tasks (docs/scale.md)")
+    p.add_argument("--address", help="with --backend ray: the cluster to join, e.g. auto or "
+                   "HOST:6379 (default: a local cluster of --workers CPUs)")
+
+
 def _config(args):
     from bevkit.config import get_config
     return get_config(args.preset, args.overrides)
 
 
+# -- checks of the command line, made before a command creates or writes anything (docs/errors.md)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _number(kind, strict: bool):
+    """An argparse type: a `kind` number > 0 (strict) or >= 0. argparse reports a bad value as
+    its usage line and `error: argument --x: ...`, exit 2."""
+    def parse(text: str):
+        value = kind(text)      # a ValueError here is argparse's "invalid int value: 'abc'"
+        if not (value > 0 if strict else value >= 0):        # `not` also refuses nan
+            raise argparse.ArgumentTypeError(
+                f"must be {'positive' if strict else 'zero or more'}, got {text}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _positive(kind):
+    return _number(kind, strict=True)
+
+
+def _non_negative(kind):
+    return _number(kind, strict=False)
+
+
+def _creatable(path: Path, flag: str) -> None:
+    """The nearest existing ancestor of `path` must be a folder, or mkdir fails later."""
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise BevkitError(f"{flag} '{path}' lies under the file '{parent}'; choose a "
+                                  "path in a folder")
+            return
+
+
+def _out_folder(path, flag: str = "--out") -> Path:
+    """An output folder: new (it is created later) or an existing folder, never a file."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise BevkitError(f"{flag} '{p}' is a file; give a folder (created if missing)")
+    _creatable(p, flag)
+    return p
+
+
+def _out_file(path, suffixes: tuple[str, ...], flag: str = "--out") -> Path:
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise BevkitError(f"{flag} must end in {', '.join(suffixes)}, got '{p}'")
+    if p.is_dir():
+        raise BevkitError(f"{flag} '{p}' is a folder; give a file name, e.g. "
+                          f"{p / ('out' + suffixes[0])}")
+    _creatable(p, flag)
+    return p
+
+
+def _device(name: str | None) -> str | None:
+    """--device, checked before any data is opened (a typo should not cost a dataset scan)."""
+    if name is None:
+        return None
+    import torch
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise BevkitError(f"unknown --device '{name}'; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and (dev.index or 0) >= torch.cuda.device_count():
+        raise BevkitError(f"--device {name}: this machine has {torch.cuda.device_count()} "
+                          "visible CUDA device(s); use --device cpu or another index")
+    return name
+
+
 def cmd_towns(args) -> int:
     from bevkit.sim.layouts import TOWNS, get_town
+    out = _out_folder(args.map, "--map") if args.map else None
     rows = [get_town(n).summary() for n in TOWNS]
-    if args.map:
+    if out:
         import cv2
         from bevkit.render.topdown import town_map
-        out = Path(args.map)
         out.mkdir(parents=True, exist_ok=True)
         for n in TOWNS:
             town = get_town(n)
@@ -55,10 +134,8 @@ def cmd_config(args) -> int:
 
 def cmd_sim_video(args) -> int:
     from bevkit.sim.video import write_sim_video
+    out = _out_file(args.out, (".mp4",))
     cfg = _config(args)
-    out = Path(args.out)
-    if out.suffix.lower() != ".mp4":
-        raise BevkitError(f"--out must end in .mp4, got '{out}'")
     stats = write_sim_video(args.town, cfg, args.seed, args.seconds, out, cameras=args.cameras,
                             weather=args.weather)
     print(json.dumps(stats))
@@ -67,7 +144,8 @@ def cmd_sim_video(args) -> int:
 
 def cmd_sim_cameras(args) -> int:
     from bevkit.sim.video import write_camera_montage
-    write_camera_montage(args.town, _config(args), args.seed, args.weather, Path(args.out),
+    out = _out_file(args.out, IMAGE_SUFFIXES)
+    write_camera_montage(args.town, _config(args), args.seed, args.weather, out,
                          warmup_s=args.warmup)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
@@ -75,24 +153,36 @@ def cmd_sim_cameras(args) -> int:
 
 def cmd_collect(args) -> int:
     from bevkit.data.collect import cli_collect
+    _out_folder(args.out)
     return cli_collect(args)
 
 
 def cmd_dataset(args) -> int:
     from bevkit.data import tools
+    if args.dataset_command == "show":
+        _out_file(args.out, IMAGE_SUFFIXES)
     return {"info": tools.cli_info, "validate": tools.cli_validate,
             "show": tools.cli_show}[args.dataset_command](args)
 
 
 def cmd_quickstart(args) -> int:
     from bevkit.quickstart import run_quickstart
-    run_quickstart(Path(args.out), _config(args))
+    out = _out_folder(args.out)
+    # resuming is fine (the tour's sim/ and the study's .study/ records are there); writing
+    # into some other non-empty folder is most likely a typo
+    if out.is_dir() and any(out.iterdir()) and not any((out / m).exists()
+                                                        for m in ("sim", ".study")):
+        raise BevkitError(f"--out '{out}' is a non-empty folder that holds no quickstart run; "
+                          "choose a new or empty folder")
+    run_quickstart(out, _config(args))
     return 0
 
 
 def cmd_train_ppo(args) -> int:
     from bevkit.train.ppo import train_command
-    summary = train_command(args.preset, args.seed, args.obs, args.out, args.steps, args.minutes)
+    _out_folder(args.out)
+    summary = train_command(args.preset, args.seed, args.obs, args.out, args.steps, args.minutes,
+                            hyperparameters=args.hp)
     print(json.dumps(summary))
     return 0
 
@@ -114,6 +204,8 @@ def cmd_train_supervised(args) -> int:
     """`bevkit train simplebev|route|redlight`: the shared supervised loop of bevkit.train."""
     import importlib
     from bevkit.train.supervised import train
+    _out_folder(args.out)
+    device = _device(args.device)
     module = importlib.import_module(f"bevkit.train.{args.train_command}")
     opts = {}
     if args.train_command == "simplebev":
@@ -124,21 +216,27 @@ def cmd_train_supervised(args) -> int:
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
         num_workers=args.workers)
-    summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=args.device)
+    summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=device)
     print(json.dumps(summary))
     return 0
 
 
 def _classes(text):
-    if not text:
+    if text is None:
         return None
-    return [c.strip() for c in text.split(",") if c.strip()]
+    classes = [c.strip() for c in text.split(",") if c.strip()]
+    if not classes:
+        raise BevkitError(f"--classes '{text}' names no BEV layer; give e.g. road,lane")
+    return classes
 
 
 def cmd_eval_supervised(args) -> int:
     """`bevkit eval iou|route|redlight`: offline metrics of a trained run on a dataset split."""
     import importlib
     modules = {"iou": "segmentation", "route": "route", "redlight": "redlight"}
+    if args.out:
+        _out_folder(args.out)
+    _device(args.device)
     module = importlib.import_module(f"bevkit.eval.{modules[args.eval_command]}")
     result = module.evaluate_command(args)
     print(json.dumps(result, indent=2) if args.json else result["table"])
@@ -147,17 +245,31 @@ def cmd_eval_supervised(args) -> int:
 
 def cmd_study(args) -> int:
     import dataclasses
+    from bevkit.data.dataset import read_meta
+    from bevkit.eval.drive import suite_episodes
     from bevkit.study import PRESETS, run
     cfg = dataclasses.replace(PRESETS[args.preset])
     for key in ("data", "runs", "out", "suite"):
         if getattr(args, key):
             setattr(cfg, key, getattr(args, key))
     if args.seeds:
-        cfg.seeds = tuple(int(s) for s in args.seeds.split(","))
+        try:
+            cfg.seeds = tuple(int(s) for s in args.seeds.split(","))
+        except ValueError:
+            raise BevkitError(f"--seeds must be integers joined by commas, e.g. 0,1,2; got "
+                              f"'{args.seeds}'") from None
     if args.ppo_minutes is not None:
         cfg.ppo_minutes = args.ppo_minutes
     if args.workers:
         cfg.workers = args.workers
+    # the steps run one after another as subprocesses: refuse here what would otherwise fail a
+    # step only after the steps before it ran (a foreign --data folder, an unknown suite)
+    for key in ("data", "runs", "out"):
+        _out_folder(getattr(cfg, key), f"--{key}")
+    data = Path(cfg.data)
+    if data.is_dir() and any(data.iterdir()):
+        read_meta(data)
+    suite_episodes(cfg.suite)
     run(cfg, only=args.only.split(",") if args.only else None, dry_run=args.dry_run)
     return 0
 
@@ -171,9 +283,12 @@ def cmd_report(args) -> int:
 
 def cmd_eval_drive(args) -> int:
     from bevkit.eval.drive import drive_command
+    if args.video:
+        _out_folder(args.video, "--video")
     result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
                            video=args.video, video_episodes=args.video_episodes,
-                           limit=args.limit, models=args.models)
+                           limit=args.limit, models=args.models, backend=args.backend,
+                           address=args.address)
     print(json.dumps(result, indent=2) if args.json else result["table"])
     return 0
 
@@ -186,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("towns", help="list the six towns; --map DIR writes a PNG map of each")
     p.add_argument("--json", action="store_true")
     p.add_argument("--map", metavar="DIR")
-    p.add_argument("--px-per-m", type=float, default=2.0)
+    p.add_argument("--px-per-m", type=_positive(float), default=2.0)
     p.set_defaults(func=cmd_towns)
 
     p = sub.add_parser("config", help="print the resolved config of a preset as JSON")
@@ -197,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                               required=True)
     p = sim.add_parser("video", help="drive a route and write an MP4 of the BEV and the town")
     p.add_argument("--town", default="Town03")
-    p.add_argument("--seconds", type=float, default=60.0)
+    p.add_argument("--seconds", type=_positive(float), default=60.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
     p.add_argument("--cameras", action="store_true", help="add the three cameras to the video")
@@ -209,7 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--town", default="Town03")
     p.add_argument("--weather", default="noon")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--warmup", type=float, default=5.0, help="seconds simulated first")
+    p.add_argument("--warmup", type=_non_negative(float), default=5.0,
+                   help="seconds simulated first")
     p.add_argument("--out", required=True)
     _add_config_args(p)
     p.set_defaults(func=cmd_sim_cameras)
@@ -221,8 +337,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--obs", default="privileged", help="observation pipeline (see docs/rl.md)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, curve, agent/)")
-    p.add_argument("--steps", type=int, help="total environment steps (default: the preset's)")
-    p.add_argument("--minutes", type=float, help="wall-time budget (default: the preset's)")
+    p.add_argument("--steps", type=_non_negative(int),
+                   help="total environment steps (default: the preset's; 0: the imitation warm "
+                        "start only)")
+    p.add_argument("--minutes", type=_non_negative(float),
+                   help="wall-time budget (default: the preset's; 0: none)")
+    p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a PPO hyper-parameter of the preset, repeatable "
+                        "(e.g. --hp bc_steps=48000); kept in train.json")
     p.set_defaults(func=cmd_train_ppo)
 
     for name, what in (("simplebev", "the SimpleBEV multi-head BEV segmenter"),
@@ -237,12 +359,14 @@ def build_parser() -> argparse.ArgumentParser:
                            help="comma-separated BEV layers (default: the thesis' 4 classes)")
             p.add_argument("--pos-weight", action="append", metavar="CLASS=W",
                            help="override a class's BCE pos_weight, repeatable")
-        p.add_argument("--steps", type=int, help="optimiser steps (default: the preset's)")
-        p.add_argument("--minutes", type=float, help="wall budget across resumes")
-        p.add_argument("--batch-size", type=int)
-        p.add_argument("--lr", type=float, help="peak learning rate")
-        p.add_argument("--threads", type=int, help="torch CPU threads")
-        p.add_argument("--workers", type=int, help="DataLoader worker processes")
+        p.add_argument("--steps", type=_positive(int),
+                       help="optimiser steps (default: the preset's)")
+        p.add_argument("--minutes", type=_non_negative(float),
+                       help="wall budget across resumes (0: none)")
+        p.add_argument("--batch-size", type=_positive(int))
+        p.add_argument("--lr", type=_positive(float), help="peak learning rate")
+        p.add_argument("--threads", type=_positive(int), help="torch CPU threads")
+        p.add_argument("--workers", type=_non_negative(int), help="DataLoader worker processes")
         p.add_argument("--seed", type=int)
         p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -257,12 +381,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--ckpt", required=True, help="a run folder (or its best.json)")
         p.add_argument("--data", required=True, help="a bevkit dataset folder")
         p.add_argument("--split", default="val", choices=["train", "val", "all"])
-        p.add_argument("--frames", type=int, default=0,
+        p.add_argument("--frames", type=_non_negative(int), default=0,
                        help="evaluate N evenly spaced frames (default 0: the whole split)")
-        p.add_argument("--batch-size", type=int, default=8)
-        p.add_argument("--examples", type=int, default=4, help="frames in the example PNG")
+        p.add_argument("--batch-size", type=_positive(int), default=8)
+        p.add_argument("--examples", type=_non_negative(int), default=4,
+                       help="frames in the example PNG")
         p.add_argument("--out", help="where the table and PNG go (default: the run folder)")
-        p.add_argument("--threads", type=int, default=2)
+        p.add_argument("--threads", type=_positive(int), default=2)
         p.add_argument("--device", help="cpu, cuda ... (default: cuda if available)")
         if name == "route":
             p.add_argument("--masks-from", metavar="SIMPLEBEV_RUN",
@@ -270,13 +395,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--json", action="store_true")
         p.set_defaults(func=cmd_eval_supervised)
     p = ev.add_parser("drive", help="closed-loop DS/RC/IS of a frozen agent on a suite")
-    p.add_argument("--agent", required=True, help="a shipped agent name or an agent folder")
+    p.add_argument("--agent", required=True, help="a shipped agent name, an agent folder, or "
+                   "'autopilot' (the privileged expert, as a reference)")
     p.add_argument("--suite", default="endless-cpu", help="endless|routes[-cpu|-tiny]")
     p.add_argument("--obs", help="observation pipeline (default: the agent's own)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--workers", type=_positive(int), default=1, help="parallel processes")
+    _add_backend_args(p)
     p.add_argument("--video", metavar="DIR", help="write MP4s of chosen episodes here")
     p.add_argument("--video-episodes", default="0", help="episode indices for --video, or all")
-    p.add_argument("--limit", type=int, help="run only the first N episodes of the suite")
+    p.add_argument("--limit", type=_positive(int),
+                   help="run only the first N episodes of the suite")
     p.add_argument("--models", metavar="KIND=PATH,...",
                    help="perception checkpoints of pred_* pipelines, e.g. simplebev=PATH,"
                         "route=PATH,redlight=PATH (default: checkpoints/*-cpu; env BEVKIT_MODELS)")
@@ -292,6 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--towns", default="Town01-Town06", help="e.g. Town01-Town06 or Town01,Town03")
     p.add_argument("--seconds", type=float, default=60.0, help="episode length (simulated s)")
     p.add_argument("--workers", type=int, default=1, help="worker processes")
+    _add_backend_args(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-share", type=float, default=0.1, help="validation share, by episode")
     p.add_argument("--noise-lateral", type=float, default=0.2, help="share of episodes with "
@@ -331,8 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results and report (default reports/PRESET)")
     p.add_argument("--suite", help="closed-loop suite (default: the preset's)")
     p.add_argument("--seeds", help="agent seeds, e.g. 0,1,2")
-    p.add_argument("--ppo-minutes", type=float, help="PPO budget per agent")
-    p.add_argument("--workers", type=int, help="closed-loop evaluation processes")
+    p.add_argument("--ppo-minutes", type=_non_negative(float),
+                   help="PPO budget per agent (0: the preset's steps)")
+    p.add_argument("--workers", type=_positive(int), help="closed-loop evaluation processes")
     p.add_argument("--only", help="run only the steps whose names start with these (comma list)")
     p.add_argument("--dry-run", action="store_true", help="print the plan, run nothing")
     p.set_defaults(func=cmd_study)
@@ -356,8 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except BevkitError as e:
-        print(f"bevkit: error: {e}", file=sys.stderr)
+    except BevkitError as e:      # bad input: one line (a message may quote a multi-line cause)
+        print(f"bevkit: error: {' '.join(str(e).splitlines())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("bevkit: interrupted", file=sys.stderr)

@@ -136,12 +136,16 @@ def _dataclass_from_dict(cls: Any, data: dict, where: str = "") -> Any:
     return cls(**kwargs)
 
 
-def from_dict(data: dict) -> Config:
-    version = data.get("schema_version", SCHEMA_VERSION)
+def check_version(version, where: str = "config") -> None:
+    """Refuse a config written by a newer bevkit (older versions are read as they are)."""
     if not isinstance(version, int) or version > SCHEMA_VERSION:
         raise BevkitError(
-            f"config schema version {version} is newer than this bevkit understands "
+            f"{where}: config schema version {version} is newer than this bevkit understands "
             f"({SCHEMA_VERSION}); upgrade bevkit to read it")
+
+
+def from_dict(data: dict) -> Config:
+    check_version(data.get("schema_version", SCHEMA_VERSION))
     return _dataclass_from_dict(Config, data)
 
 
@@ -159,11 +163,13 @@ def apply_override(cfg: Config, assignment: str) -> None:
     obj: Any = cfg
     for p in parts[:-1]:
         if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
-            raise BevkitError(f"override '{path}': no section '{p}'")
+            raise BevkitError(f"override '{path}': no section '{p}'; run bevkit config to "
+                              "see the sections and fields")
         obj = getattr(obj, p)
     name = parts[-1]
     if not dataclasses.is_dataclass(obj) or name not in {f.name for f in dataclasses.fields(obj)}:
-        raise BevkitError(f"override '{path}': unknown field '{name}'")
+        raise BevkitError(f"override '{path}': unknown field '{name}'; run bevkit config to "
+                          "see the fields")
     tp = typing.get_type_hints(type(obj))[name]
     setattr(obj, name, _from_value(tp, value, path))
 

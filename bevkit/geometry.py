@@ -27,7 +27,9 @@ _WGS84_E2 = 6.69437999014e-3
 
 def wrap_angle(a):
     """Wrap radians to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    w = (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    # just below -pi the modulo rounds up to exactly 2 pi, which would give +pi
+    return w - 2 * np.pi * (w >= np.pi)
 
 
 def rot2(yaw: float) -> np.ndarray:

@@ -148,7 +148,7 @@ def run(c: StudyConfig, only: list[str] | None = None, dry_run: bool = False,
     if only:
         unknown = [o for o in only if not any(s.name.startswith(o) for s in steps)]
         if unknown:
-            raise BevkitError(f"no study step starts with {unknown}; steps: "
+            raise BevkitError(f"no study step starts with {unknown}; choose --only from: "
                               f"{', '.join(s.name for s in steps)}")
         steps = [s for s in steps if any(s.name.startswith(o) for o in only)]
     for s in steps:

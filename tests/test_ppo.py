@@ -163,6 +163,31 @@ def test_resume_continues_and_refuses_another_setup(tmp_path):
     assert saved["state"]["resumes"] == 1
     with pytest.raises(BevkitError, match="resume it with those"):
         train(ppo, seed=2, out=out, env_fn=ToyTask, progress=False)
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(BevkitError, match=r"other hyper-parameters \(lr 0.0003 -> 0.001\)"):
+        train(get_ppo_config("tiny", total_steps=512, lr=1e-3), seed=1, out=out,
+              env_fn=ToyTask, progress=False)
+    assert (out / "last.pt").read_bytes() == before
+
+
+def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():
+    from bevkit.train.ppo import parse_hyperparameters
+    hp = parse_hyperparameters(["bc_steps=48e3", "lr=3e-4", "towns=Town01,Town03"])
+    cfg = get_ppo_config("cpu", **hp)
+    assert (cfg.bc_steps, cfg.lr, cfg.towns) == (48000, 3e-4, ("Town01", "Town03"))
+    with pytest.raises(BevkitError, match="expects NAME=VALUE"):
+        parse_hyperparameters(["bc_steps"])
+    with pytest.raises(BevkitError, match="unknown PPO hyper-parameter 'bc_stpes'"):
+        parse_hyperparameters(["bc_stpes=1"])
+    with pytest.raises(BevkitError, match="'bc_steps' needs a int, got 'many'"):
+        get_ppo_config("cpu", bc_steps="many")
+
+
+def test_cli_train_ppo_with_a_bad_hp_exits_2_and_writes_nothing(tmp_path, capsys):
+    from bevkit.cli import main
+    assert main(["train", "ppo", "--preset", "tiny", "--out", str(tmp_path / "r"),
+                 "--hp", "gamma=high"]) == 2
+    assert "gamma" in capsys.readouterr().err and not (tmp_path / "r").exists()
 
 
 def test_agent_trained_with_one_pipeline_is_refused_with_another(tmp_path):
@@ -255,3 +280,14 @@ def test_train_with_warm_start_keeps_the_imitation_agent_and_resumes_without_red
     state = torch.load(out / "last.pt", weights_only=True)["state"]
     assert state["global_step"] == 256 and state["resumes"] == 1
     assert len(state["bc"]["rounds"]) == 1
+
+
+def test_autopilot_reference_agent_drives_the_suite_without_infractions():
+    from bevkit.eval.drive import evaluate
+    res = evaluate("autopilot", "endless-tiny", limit=1, progress=False)
+    ep = res["episodes"][0]
+    assert res["agent"] == "autopilot" and res["obs"] == "privileged"
+    assert ep["RC"] > 0.5 and ep["IS"] == 1.0, ep
+    from bevkit.agents import load_agent
+    with pytest.raises(BevkitError, match="drop --obs no_road_lane"):
+        load_agent("autopilot", obs="no_road_lane")

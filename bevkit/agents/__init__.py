@@ -91,13 +91,48 @@ class Agent:
         check_compatible(self.pipeline, pipeline, f"agent '{self.name}'")
 
 
+class Autopilot:
+    """The privileged autopilot as a reference driver (``--agent autopilot``): the collector's
+    expert (`bevkit.data.autopilot`) without perturbations. It reads the world, not the BEV, so
+    the harness asks the env for its action (``RoachEnv(expert=True)``) instead of calling act."""
+
+    name = "autopilot"
+    uses_expert = True
+
+    def __init__(self, preset: str = "cpu"):
+        self.folder = Path(self.name)
+        self.preset = preset
+        self.meta = {"name": self.name, "preset": preset, "obs": "privileged"}
+        self.pipeline = "privileged"
+
+    def act(self, obs: dict, info: dict) -> np.ndarray:
+        return np.asarray(info["expert_action"], np.float32)
+
+    def check_obs(self, pipeline: str) -> None:
+        if pipeline != "privileged":
+            raise BevkitError(f"the autopilot reads the simulator, not an observation pipeline: "
+                              f"drop --obs {pipeline} (or use a trained agent)")
+
+
 def load_agent(name_or_path: str, obs: str | None = None) -> Agent:
     """Load a frozen agent; with `obs`, refuse an incompatible observation pipeline."""
+    if name_or_path == "autopilot":
+        agent = Autopilot()
+        if obs is not None:
+            agent.check_obs(obs)
+        return agent
     from safetensors.torch import load_file
     from bevkit.models.roach_policy import RoachPolicy
+    from bevkit.config import check_version
     folder = resolve(name_or_path)
-    meta = json.loads((folder / META).read_text())
-    policy = RoachPolicy.from_spec(meta["policy"])
+    try:
+        meta = json.loads((folder / META).read_text())
+        spec = meta["policy"]
+    except (ValueError, KeyError, TypeError):
+        raise BevkitError(f"{folder / META}: not a bevkit agent record (no policy spec); "
+                          "give an agent folder written by bevkit train ppo") from None
+    check_version((meta.get("env_config") or {}).get("schema_version", 1), str(folder / META))
+    policy = RoachPolicy.from_spec(spec)
     policy.load_state_dict(load_file(str(folder / WEIGHTS)))
     policy.eval()
     agent = Agent(folder, meta, policy)

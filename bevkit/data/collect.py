@@ -23,14 +23,22 @@ shards open at a kill) are deleted, closed shards missing from meta.json (a kill
 and metadata) are adopted from their footers, and only missing episodes are collected. A
 different config is refused. Each worker has one open shard, so a kill loses at most one open
 shard per worker.
+
+Backends: `process` (the default) runs `--workers` local processes that each record and write
+their own shards; `ray` (`bevkit.distributed`) runs episodes as Ray tasks that only record, and
+the driver writes them into shards in episode order, exactly as one process does (docs/scale.md).
+A stop (an error, a dead worker, a full disk, Ctrl-C) drops the shards still open, so what is
+left validates as an incomplete dataset and the same command resumes it.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import queue
+import shutil
 import signal
 import sys
 import time
@@ -51,6 +59,7 @@ from bevkit.data.writer import (FrameBuffer, ShardWriter, encode_jpeg, pack_bev,
 END_ON = ("collision_vehicle", "collision_pedestrian", "collision_static", "route_deviation",
           "blocked")
 SPLIT_BLOCK = 10
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
 @dataclass
@@ -85,6 +94,8 @@ class CollectConfig:
             raise BevkitError("collect: row groups must hold 32-128 frames (SPEC 10)")
         if not 0.0 <= self.val_share < 1.0:
             raise BevkitError("collect: val share must be in [0, 1)")
+        if not self.shard_mb > 0:
+            raise BevkitError(f"collect: --shard-mb must be positive, got {self.shard_mb}")
         for s in (self.noise.lateral_share, self.noise.longitudinal_share):
             if not 0.0 <= s <= 1.0:
                 raise BevkitError("collect: noise shares must be in [0, 1]")
@@ -264,20 +275,27 @@ def _die_with_parent():
 
 
 class _Work:
-    """The loop a worker runs: take episode indices, record, write, report."""
+    """The loop a worker runs: take episode indices, record, write, report. The Ray backend's
+    driver uses only `write` and `close` (its tasks record)."""
 
     def __init__(self, c: CollectConfig, root: Path, send, alloc_shard, parent_pid=None):
         self.c, self.root, self.send, self.alloc = c, Path(root), send, alloc_shard
         self.parent_pid = parent_pid
-        self.rec = EpisodeRecorder(c)
+        self._rec: EpisodeRecorder | None = None
         self.writer: ShardWriter | None = None
 
     def _alive(self) -> bool:
         return self.parent_pid is None or os.getppid() == self.parent_pid
 
     def episode(self, index: int):
+        if self._rec is None:
+            self._rec = EpisodeRecorder(self.c)
         spec = episode_spec(self.c, index)
-        table, record = self.rec.record(spec, progress=lambda n: self.send(("frames", n)))
+        table, record = self._rec.record(spec, progress=lambda n: self.send(("frames", n)))
+        self.write(index, table, record)
+
+    def write(self, index: int, table, record: dict):
+        """Append an episode to the open shard; the shard closes at --shard-mb."""
         if self.writer is None:
             self.writer = ShardWriter(self.root, self.alloc(), self.c.row_group_frames)
         self.writer.write_episode(table, record)
@@ -321,10 +339,13 @@ def _worker_main(c_dict, root, tasks, results, counter, parent_pid):
             work.episode(int(i))
         work.close()
         results.put(("done",))
-    except BaseException:
-        results.put(("error", traceback.format_exc()))
+    except BaseException as e:
         if work.writer is not None:
-            work.writer.abort()
+            work.writer.abort()   # first: on a full disk this frees the space it held
+        if isinstance(e, OSError) and e.errno in DISK_FULL:
+            results.put(("disk_full", e.errno, e.strerror or str(e)))
+        else:
+            results.put(("error", traceback.format_exc()))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -483,10 +504,17 @@ def next_shard_number(root: Path) -> int:
 # the collector
 
 def collect(root: Path, c: CollectConfig, workers: int = 1, resume_required: bool = False,
-            progress: bool = True, log=None) -> dict:
-    """Collect (or resume) the dataset at `root`; returns its meta.json content."""
+            progress: bool = True, log=None, backend: str = "process",
+            address: str | None = None) -> dict:
+    """Collect (or resume) the dataset at `root`; returns its meta.json content.
+
+    `backend` "process" runs `workers` local processes; "ray" runs the episodes as Ray tasks on
+    the cluster at `address` (or a local one of `workers` CPUs)."""
     from tqdm import tqdm
+
+    from bevkit.distributed import check_backend
     log = log or (lambda s: print(s, file=sys.stderr))
+    check_backend(backend, address)
     if workers < 1:
         raise BevkitError("--workers must be >= 1")
     root = Path(root)
@@ -498,8 +526,10 @@ def collect(root: Path, c: CollectConfig, workers: int = 1, resume_required: boo
     if not todo:
         log(f"{root}: all {c.episodes} episodes are there; nothing to collect")
         return st.meta()
-    log(f"{root}: collecting {len(todo)} episodes ({len(st.episodes)} already there) "
-        f"with {workers} worker(s)")
+    where = (f"on the Ray cluster at {address}" if address else
+             f"on a local Ray cluster of {workers} CPU(s)") if backend == "ray" \
+        else f"with {workers} worker(s)"
+    log(f"{root}: collecting {len(todo)} episodes ({len(st.episodes)} already there) {where}")
     bar = tqdm(total=total, initial=done_frames, unit="frame", disable=not progress,
                desc="collect", dynamic_ncols=True, smoothing=0.1)
     frames = done_frames
@@ -515,37 +545,77 @@ def collect(root: Path, c: CollectConfig, workers: int = 1, resume_required: boo
         elif kind == "shard":
             st.add_shard(msg[1], msg[2])
             st.save()
+        elif kind == "disk_full":
+            raise OSError(msg[1], msg[2])
         elif kind == "error":
             raise RuntimeError("a collection worker failed:\n" + msg[1])
 
     first = next_shard_number(root)
+    stopped = True
     try:
-        if workers == 1:
-            import cv2
-            cv2.setNumThreads(1)
-            counter = [first]
-
-            def alloc():
-                counter[0] += 1
-                return counter[0] - 1
-
-            work = _Work(c, root, handle, alloc)
-            try:
-                for i in todo:
-                    work.episode(i)
-                work.close()
-            except BaseException:
-                if work.writer is not None:
-                    work.writer.abort()   # an interrupted shard: drop it (resume redoes it)
-                raise
+        if backend == "ray":
+            _collect_ray(root, c, workers, todo, first, handle, address)
+        elif workers == 1:
+            _collect_serial(root, c, todo, first, handle)
         else:
             _collect_parallel(root, c, workers, todo, first, handle)
+        stopped = False
+    except OSError as e:
+        if e.errno not in DISK_FULL:
+            raise
+        free = shutil.disk_usage(root).free / 1e6
+        raise BevkitError(
+            f"{root}: the disk is full ({e.strerror or e}; {free:.0f} MB free now); collection "
+            f"stopped with {len(st.episodes)} of {c.episodes} episodes in closed shards, which "
+            "are kept: free some space and run the same command again to finish") from None
     finally:
         bar.close()
+        if stopped:
+            _drop_open_shards(root)
     meta = st.meta()
     log(f"{root}: {meta['counts']['episodes']} episodes, {meta['counts']['frames']} frames "
         f"({meta['counts']['frames'] * dt / 3600:.3f} h), {len(meta['shards'])} shard(s)")
     return meta
+
+
+def _drop_open_shards(root: Path):
+    """After a stop, delete the shards still open (`*.tmp`; their episodes are collected again
+    on resume), so that what is left validates. Only this collector writes in `root`."""
+    data = Path(root) / S.DATA_DIR
+    for tmp in data.rglob("*.parquet.tmp") if data.exists() else []:
+        tmp.unlink(missing_ok=True)
+
+
+def _shard_counter(first: int):
+    counter = [first]
+
+    def alloc():
+        counter[0] += 1
+        return counter[0] - 1
+    return alloc
+
+
+def _collect_serial(root, c, todo, first, handle):
+    import cv2
+    cv2.setNumThreads(1)
+    work = _Work(c, root, handle, _shard_counter(first))
+    try:
+        for i in todo:
+            work.episode(i)
+        work.close()
+    except BaseException:
+        if work.writer is not None:
+            work.writer.abort()   # an interrupted shard: drop it (resume redoes it)
+        raise
+
+
+def _exit_reason(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def _collect_parallel(root, c, workers, todo, first, handle):
@@ -566,12 +636,16 @@ def _collect_parallel(root, c, workers, todo, first, handle):
     finished = 0
     try:
         while finished < n:
+            # a worker that died (killed, out of memory) stops the collection at once: its
+            # open shard is lost and its episode would never be reported
+            dead = [p for p in procs if p.exitcode not in (0, None)]
+            if dead:
+                raise BevkitError(
+                    f"a collection worker died ({_exit_reason(dead[0].exitcode)}); the closed "
+                    "shards are kept: run the same command again to finish")
             try:
-                msg = results.get(timeout=2.0)
+                msg = results.get(timeout=1.0)
             except queue.Empty:
-                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
-                if dead:
-                    raise RuntimeError(f"a collection worker died (exit code {dead[0].exitcode})")
                 continue
             if msg[0] == "done":
                 finished += 1
@@ -583,6 +657,82 @@ def _collect_parallel(root, c, workers, todo, first, handle):
                 p.terminate()
         for p in procs:
             p.join(timeout=5)
+        # episode indices nobody will take: without this, exiting waits forever for the
+        # queue's feeder thread to push them into a pipe no one reads
+        tasks.cancel_join_thread()
+        # a shard another worker closed just before the stop is still listed
+        while True:
+            try:
+                msg = results.get(timeout=0.1)
+            except (queue.Empty, OSError, ValueError):
+                break
+            if msg[0] == "shard":
+                try:
+                    handle(msg)
+                except OSError:
+                    break     # a full disk: resume adopts the shard from its footer
+
+
+# the Ray backend: tasks record, the driver writes
+
+_RECORDERS: dict[str, EpisodeRecorder] = {}
+
+
+def _record_task(c_dict: dict, index: int):
+    """A Ray task: episode `index` -> (Arrow table, episode row). The recorder and its BEV
+    renderers per town stay in the worker process from one task to the next."""
+    import cv2
+    cv2.setNumThreads(1)
+    key = json.dumps(c_dict, sort_keys=True)
+    if key not in _RECORDERS:
+        _RECORDERS.clear()
+        _RECORDERS[key] = EpisodeRecorder(CollectConfig.from_dict(c_dict))
+    rec = _RECORDERS[key]
+    return rec.record(episode_spec(rec.c, index))
+
+
+def _collect_ray(root, c, workers, todo, first, handle, address):
+    """Episodes stream back as they finish (`ray.wait`) and are written in episode order by
+    this process alone, through the same `_Work.write` as --workers 1: the dataset is
+    byte-identical to a one-process collection whatever the cluster, a re-run task (its worker
+    died) cannot write twice, and the workers need no shared file system."""
+    from bevkit.distributed import cancel, cluster_cpus, lost_worker, ray_cluster, remote
+    with ray_cluster(address, workers) as ray:
+        task = remote(ray, _record_task)
+        c_dict = asdict(c)
+        # enough in flight to keep every CPU busy while the driver waits for the next episode
+        # in order; finished episodes wait in Ray's object store, not in this process
+        window = 2 * cluster_cpus(ray)
+        work = _Work(c, root, handle, _shard_counter(first))
+        running: dict = {}                 # ObjectRef -> episode index
+        finished: dict[int, object] = {}   # episode index -> ObjectRef, not yet written
+        submitted = 0
+        try:
+            for i in todo:
+                while i not in finished:
+                    while submitted < len(todo) and len(running) + len(finished) < window:
+                        running[task.remote(c_dict, todo[submitted])] = todo[submitted]
+                        submitted += 1
+                    done, _ = ray.wait(list(running), num_returns=1)
+                    for ref in done:
+                        finished[running.pop(ref)] = ref
+                try:
+                    table, record = ray.get(finished.pop(i))
+                except Exception as e:
+                    if not lost_worker(ray, e):
+                        raise
+                    raise BevkitError(
+                        f"episode {i}: its Ray worker died on every try ({type(e).__name__}); "
+                        "the closed shards are kept: run the same command again to finish"
+                    ) from None
+                handle(("frames", int(record["frames"])))
+                work.write(i, table, record)
+            work.close()
+        except BaseException:
+            cancel(ray, list(running))
+            if work.writer is not None:
+                work.writer.abort()
+            raise
 
 
 def episodes_for_hours(hours: float, episode_s: float) -> int:
@@ -615,7 +765,8 @@ def cli_collect(args) -> int:
                       val_share=float(args.val_share), jpeg_quality=int(args.jpeg_quality),
                       shard_mb=float(args.shard_mb), noise=noise)
     meta = collect(root, c, workers=int(args.workers), resume_required=bool(args.resume),
-                   progress=not args.quiet)
+                   progress=not args.quiet, backend=getattr(args, "backend", "process"),
+                   address=getattr(args, "address", None))
     print(json.dumps({"out": str(root), **meta["counts"], "shards": len(meta["shards"])}))
     return 0
 

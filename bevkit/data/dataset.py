@@ -1,6 +1,7 @@
 """Reading a dataset: `BevDataset`, a map-style torch Dataset (SPEC 10).
 
-- Only `episodes.parquet` and `meta.json` are read when the dataset is built; shards are opened
+- Only `episodes.parquet`, `meta.json` and the shards' footers (to refuse foreign files and
+  other schema versions up front) are read when the dataset is built; shards are opened
   lazily, per process (each DataLoader worker opens its own handles on first use, and sets
   OpenCV to one thread).
 - Only the columns the requested fields need are read, one row group at a time, and the last
@@ -72,18 +73,28 @@ _FIELD_COLUMNS = {
 }
 
 
+_WHAT_IS_A_DATASET = "give a folder written by bevkit collect"
+
+
 def read_meta(root: Path) -> dict:
+    from bevkit.config import check_version as check_config_version
     root = Path(root)
     p = root / S.META_FILE
-    if not p.exists():
-        raise BevkitError(f"'{root}' is not a bevkit dataset: no {S.META_FILE}")
+    if not root.is_dir():
+        raise BevkitError(f"'{root}' is not a bevkit dataset: no such folder; "
+                          f"{_WHAT_IS_A_DATASET}")
+    if not p.is_file():
+        raise BevkitError(f"'{root}' is not a bevkit dataset: no {S.META_FILE}; "
+                          f"{_WHAT_IS_A_DATASET}")
     try:
         meta = json.loads(p.read_text())
     except ValueError as e:
-        raise BevkitError(f"{p}: not valid JSON ({e})") from None
-    if meta.get("format") != S.FORMAT_NAME:
-        raise BevkitError(f"{p}: not a bevkit dataset (format {meta.get('format')!r})")
+        raise BevkitError(f"{p}: not valid JSON ({e}); {_WHAT_IS_A_DATASET}") from None
+    if not isinstance(meta, dict) or meta.get("format") != S.FORMAT_NAME:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise BevkitError(f"{p}: not a bevkit dataset (format {got!r}); {_WHAT_IS_A_DATASET}")
     S.check_version(meta.get("schema_version"), str(p))
+    check_config_version((meta.get("config") or {}).get("schema_version", 1), str(p))
     return meta
 
 
@@ -91,9 +102,29 @@ def read_episodes(root: Path):
     p = Path(root) / S.EPISODES_FILE
     if not p.exists():
         raise BevkitError(f"'{root}': no {S.EPISODES_FILE}")
-    t = pq.read_table(p)
-    S.check_version(int((t.schema.metadata or {}).get(S.KV_SCHEMA_VERSION, b"-1")), str(p))
+    try:
+        t = pq.read_table(p)
+    except Exception as e:  # noqa: BLE001  (any unreadable file means the same to the user)
+        raise BevkitError(f"{p}: not a readable Parquet file ({e}); run bevkit dataset "
+                          "validate") from None
+    raw = (t.schema.metadata or {}).get(S.KV_SCHEMA_VERSION)
+    if raw is not None:
+        S.check_version(int(raw), str(p))
+    if raw is None or tuple(t.schema.names) != S.EPISODE_NAMES:
+        raise BevkitError(f"{p}: not a bevkit episodes table (columns {t.schema.names[:4]}...); "
+                          "run bevkit dataset validate, or re-collect the dataset")
     return t
+
+
+def open_shard(path: Path) -> pq.ParquetFile:
+    """Open one shard, refusing a missing or foreign file and other schema versions."""
+    try:
+        f = pq.ParquetFile(str(path))
+    except Exception as e:  # noqa: BLE001
+        raise BevkitError(f"{path}: cannot open shard ({e}); run bevkit dataset validate") \
+            from None
+    S.check_shard_schema(f.schema_arrow, str(path))
+    return f
 
 
 def pool_layers(layers: np.ndarray, size: int, names=BEV_LAYERS, pool: dict | None = None
@@ -168,6 +199,8 @@ class BevDataset(Dataset):
         self.ep_start = np.concatenate([[0], np.cumsum(self.ep_frames)]).astype(np.int64)
         self.rg_frames = int(self.meta.get("collect", {}).get("row_group_frames", 64))
         self._pid = None
+        for rel in self.shards:      # footers only: refuse unreadable data before any work
+            open_shard(self.root / rel)
 
     # -- process-local state (never pickled) ---------------------------------------------------
     def __getstate__(self):
@@ -188,13 +221,7 @@ class BevDataset(Dataset):
     def _file(self, s: int) -> pq.ParquetFile:
         f = self._files.get(s)
         if f is None:
-            path = self.root / self.shards[s]
-            try:
-                f = pq.ParquetFile(str(path))
-            except Exception as e:  # noqa: BLE001
-                raise BevkitError(f"{path}: cannot open shard ({e})") from None
-            ver = (f.schema_arrow.metadata or {}).get(S.KV_SCHEMA_VERSION, b"-1")
-            S.check_version(int(ver), str(path))
+            f = open_shard(self.root / self.shards[s])
             md = f.metadata
             self._rg_starts[s] = np.cumsum([0] + [md.row_group(g).num_rows
                                                   for g in range(md.num_row_groups)])
@@ -360,4 +387,4 @@ class RowGroupShuffleSampler(Sampler):
 
 
 __all__ = ["BevDataset", "RowGroupShuffleSampler", "pool_layers", "read_meta", "read_episodes",
-           "FIELDS", "MASK_CLASSES", "POOL"]
+           "open_shard", "FIELDS", "MASK_CLASSES", "POOL"]

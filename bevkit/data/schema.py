@@ -177,6 +177,23 @@ def schema_mismatch(actual: pa.Schema) -> str | None:
     return None
 
 
+def check_shard_schema(actual: pa.Schema, where: str) -> None:
+    """Refuse a shard this bevkit cannot read: another schema version, or not a bevkit shard."""
+    raw = (actual.metadata or {}).get(KV_SCHEMA_VERSION)
+    if raw is None:
+        problem = "no bevkit schema version in its footer"
+    else:
+        try:
+            version = int(raw)
+        except ValueError:
+            version = raw.decode(errors="replace")
+        check_version(version, where)
+        problem = schema_mismatch(actual)
+    if problem:
+        raise BevkitError(f"{where}: not a bevkit dataset shard ({problem}); run "
+                          "bevkit dataset validate on the dataset, or re-collect it")
+
+
 def bev_meta() -> dict:
     from bevkit.geometry import BEV_AREA_M, BEV_BEHIND_M
     return {"layers": list(BEV_LAYERS), "shape": list(BEV_SHAPE), "px_per_m": BEV_PX_PER_M,

@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 
 from bevkit import BevkitError
 from bevkit.data import schema as S
-from bevkit.data.dataset import read_episodes, read_meta
+from bevkit.data.dataset import open_shard, read_episodes, read_meta
 from bevkit.data.writer import file_sha256, read_shard_episodes, unpack_bev
 
 
@@ -185,7 +185,7 @@ def info(root) -> dict:
             "weather_precipitation", "noisy", "noise_lat_on", "noise_lon_on", "red_light"]
     parts = []
     for s in meta["shards"]:
-        parts.append(pq.read_table(root / s["path"], columns=cols).to_pydict())
+        parts.append(open_shard(root / s["path"]).read(columns=cols).to_pydict())
     cat = {c: np.concatenate([np.asarray(p[c]) for p in parts]) if parts else np.zeros(0)
            for c in cols}
     n = len(cat["episode_id"])
@@ -254,12 +254,13 @@ def read_frame(root, episode: int, frame: int, columns=None) -> dict:
     read_meta(root)
     eps = {e["episode_id"]: e for e in read_episodes(root).to_pylist()}
     if episode not in eps:
-        raise BevkitError(f"{root}: no episode {episode} (have {min(eps, default=None)}.."
-                          f"{max(eps, default=None)})")
+        raise BevkitError(f"{root}: no episode {episode}; choose --episode in "
+                          f"{min(eps, default=None)}..{max(eps, default=None)}")
     e = eps[episode]
     if not 0 <= frame < e["frames"]:
-        raise BevkitError(f"episode {episode} has frames 0..{e['frames'] - 1}, not {frame}")
-    f = pq.ParquetFile(str(root / e["shard"]))
+        raise BevkitError(f"episode {episode} has no frame {frame}; choose --frame in "
+                          f"0..{e['frames'] - 1}")
+    f = open_shard(root / e["shard"])
     row = int(e["row_start"]) + frame
     start = 0
     for g in range(f.metadata.num_row_groups):
@@ -314,6 +315,10 @@ def cli_info(args) -> int:
 
 
 def cli_validate(args) -> int:
+    # a path that is no folder is a typo (exit 2); a folder that is no valid dataset, the verdict
+    if not Path(args.path).is_dir():
+        raise BevkitError(f"'{args.path}' is not a folder; give a dataset folder written by "
+                          "bevkit collect")
     res = validate(args.path, deep=args.deep)
     if args.json:
         print(json.dumps(res, indent=2))

@@ -1,7 +1,8 @@
 """Closed-loop evaluation of a frozen agent on a fixed, versioned suite (SPEC 13).
 
 `bevkit eval drive --agent NAME_OR_PATH --suite SUITE [--obs PIPELINE] [--workers W]
-[--models simplebev=PATH,route=PATH,redlight=PATH] [--video DIR] --json`
+[--models simplebev=PATH,route=PATH,redlight=PATH] [--video DIR] [--backend ray [--address A]]
+--json`; with `--backend ray` the episodes are Ray tasks (docs/scale.md), same scores.
 
 Suites (`SUITES`, version `SUITE_VERSION`; `suite_episodes(name)` lists them): each episode is
 (town, world seed, vehicles, pedestrians, weather, duration or route length). Traffic is the
@@ -102,9 +103,10 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     from bevkit.env.roach_env import REASONS, RoachEnv
     torch.set_num_threads(1)
     agent = load_agent(agent_ref, obs)
+    expert = getattr(agent, "uses_expert", False)   # the autopilot reference driver
     env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
                    towns=[episode["town"]], training=False, route_mode=episode["route_mode"],
-                   models=models)
+                   models=models, expert=expert)
     dt = env.cfg.sim.dt
     options = {k: episode[k] for k in ("town", "seed", "vehicles", "pedestrians", "weather",
                                        "route_mode")}
@@ -127,7 +129,7 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     try:
         while not done:
             t1 = time.perf_counter()
-            a = agent.act(o)
+            a = agent.act(o, info) if expert else agent.act(o)
             policy_s += time.perf_counter() - t1
             o, r, term, trunc, info = env.step(a)
             steps += 1
@@ -165,8 +167,14 @@ def _worker(args):
 
 def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 1,
              video: str | None = None, video_episodes="0", limit: int | None = None,
-             progress: bool = True, models=None) -> dict:
+             progress: bool = True, models=None, backend: str = "process",
+             address: str | None = None) -> dict:
     from bevkit.agents import load_agent
+    from bevkit.distributed import check_backend
+    check_backend(backend, address)
+    if backend == "ray" and video:
+        raise BevkitError("--video needs --backend process (Ray workers may write on other "
+                          "machines)")
     agent = load_agent(agent_ref)
     obs = obs or agent.pipeline
     agent.check_obs(obs)
@@ -199,7 +207,9 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
              if video and e["index"] in chosen else None, models) for e in episodes]
     t0 = time.perf_counter()
     from tqdm import tqdm
-    if workers == 1:
+    if backend == "ray":
+        results = _run_on_ray(jobs, workers, address, f"eval {suite}", progress)
+    elif workers == 1:
         results = [run_episode(*j) for j in tqdm(jobs, desc=f"eval {suite}", disable=not progress)]
     else:
         import multiprocessing as mp
@@ -211,12 +221,43 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     out = {"suite": suite, "suite_version": SUITE_VERSION, "suite_hash": suite_hash(suite),
            "agent": agent.name, "agent_folder": _portable(ref), "obs": obs,
            "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
-           "wall_s": round(time.perf_counter() - t0, 1), "workers": workers}
+           "wall_s": round(time.perf_counter() - t0, 1), "workers": workers,
+           "backend": backend}
     if used:
         out["models"] = used
         out["perception_ms"] = perception_mean(results)
     out["table"] = format_table(out)
     return out
+
+
+def _run_on_ray(jobs, workers, address, desc, progress) -> list[dict]:
+    """`run_episode` as Ray tasks (re-run when a worker dies); results in suite order."""
+    from tqdm import tqdm
+
+    from bevkit.distributed import cancel, lost_worker, ray_cluster, remote
+    with ray_cluster(address, workers) as ray:
+        task = remote(ray, run_episode)
+        index = {task.remote(*j): k for k, j in enumerate(jobs)}
+        results: list = [None] * len(jobs)
+        running = list(index)
+        with tqdm(total=len(jobs), desc=desc, disable=not progress) as bar:
+            try:
+                while running:
+                    done, running = ray.wait(running, num_returns=1)
+                    for ref in done:
+                        k = index[ref]
+                        try:
+                            results[k] = ray.get(ref)
+                        except Exception as e:
+                            if not lost_worker(ray, e):
+                                raise
+                            raise BevkitError(f"episode {jobs[k][1]['index']}: its Ray worker "
+                                              f"died on every try ({type(e).__name__})") from None
+                        bar.update(1)
+            except BaseException:
+                cancel(ray, running)
+                raise
+    return results
 
 
 def _portable(path: str) -> str:
@@ -265,6 +306,7 @@ def perception_mean(results: list[dict]) -> dict:
 
 def drive_command(agent: str, suite: str, obs: str | None = None, workers: int = 1,
                   video: str | None = None, video_episodes="0", limit: int | None = None,
-                  models=None) -> dict:
+                  models=None, backend: str = "process", address: str | None = None) -> dict:
     """What `bevkit eval drive` runs."""
-    return evaluate(agent, suite, obs, workers, video, video_episodes, limit, models=models)
+    return evaluate(agent, suite, obs, workers, video, video_episodes, limit, models=models,
+                    backend=backend, address=address)

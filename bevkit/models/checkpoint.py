@@ -23,3 +23,23 @@ def check_spec(spec: dict, expected: dict, who: str) -> None:
         if _norm(spec[key]) != _norm(want):
             raise BevkitError(f"{who} mismatch in '{key}': checkpoint has {_norm(spec[key])!r}, "
                               f"expected {_norm(want)!r}")
+
+
+def load_checkpoint(path, fix: str, map_location="cpu"):
+    """``torch.load(path, weights_only=True)``, refusing a truncated or corrupt file with a
+    one-line :class:`BevkitError` that names it and ends with ``fix`` (what to do about it).
+
+    torch's zip reader does not check the CRC-32 of the records, so a flipped byte inside a
+    tensor loads silently as a wrong weight; `zipfile.testzip` checks every record first
+    (a pass over the file, ~50 ms for 50 MB)."""
+    import zipfile
+    import torch
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+        if bad is not None:
+            raise ValueError(f"bad CRC-32 in record '{bad}'")
+        return torch.load(path, weights_only=True, map_location=map_location)
+    except Exception as e:  # noqa: BLE001  (any failure to read means the same to the user)
+        why = str(e).splitlines()[0][:80] if str(e) else type(e).__name__
+        raise BevkitError(f"{path}: truncated or corrupt checkpoint ({why}); {fix}") from None

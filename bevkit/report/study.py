@@ -197,13 +197,18 @@ def write_report(root: Path, preset: str = "cpu") -> str:
     """Assemble ``root/README.md`` from the result files under ``root``; returns the text."""
     root = Path(root)
     if not root.is_dir():
-        raise BevkitError(f"'{root}' does not exist; run the study first (tools/reproduce.sh) "
+        what = "is a file, not a results folder" if root.exists() else "does not exist"
+        raise BevkitError(f"'{root}' {what}; run the study first (tools/reproduce.sh) "
                           "or pass the folder that holds its results")
     iou4 = _read(root / "simplebev-4c" / "iou_val.json")
     iou2 = _read(root / "simplebev-2c" / "iou_val.json")
     route = _read(root / "route" / "route_val.json")
     red = _read(root / "redlight" / "redlight_val.json")
     drive = drive_results(root)
+    if not any((iou4, iou2, route, red, drive)):     # most likely the wrong folder
+        raise BevkitError(f"'{root}' holds no study results (no simplebev-4c/iou_val.json, "
+                          "route/, redlight/ or drive/ results); run bevkit study --out there "
+                          "first, or pass the folder that holds its results")
     parts = [f"# bevkit study report ({preset} preset)", "",
              "Every bevkit number below was measured by the command named in its section; the "
              "thesis' numbers are beside them. `not run` means no result file was found.", "",

@@ -174,6 +174,8 @@ class Traffic:
         use = ok & (g < gap) & (g > -L)
         gap = np.where(use, g, gap)
         dv = np.where(use, self.speed - b_v[i], dv)
+        # queued: someone (a vehicle, the ego, a pedestrian) is between it and its stop line
+        queued = use & (g < T.length[self.lane] - front)
         # mid lane change, the lane being left still has the vehicle's tail in it
         changing = np.abs(self.lat) > 0.3
         if changing.any():
@@ -226,7 +228,7 @@ class Traffic:
             gap, dv = np.where(use, g, gap), np.where(use, self.speed - self.speed[m], dv)
 
         # 2. junction grants
-        self._grants(rem, light_state, b_lane, b_s, ego_lane, ego_next)
+        self._grants(rem, light_state, b_lane, b_s, ego_lane, ego_next, queued)
         stop = town.is_connector[nxt] & ~self.granted
         g_stop = np.where(stop, rem - 0.5, 1e3)
 
@@ -281,7 +283,7 @@ class Traffic:
                 held[ego_next] += 1
         return held
 
-    def _grants(self, rem, light_state, b_lane, b_s, ego_lane, ego_next):
+    def _grants(self, rem, light_state, b_lane, b_s, ego_lane, ego_next, queued):
         town = self.town
         nxt = self.next
         # revoke a grant not yet used when the light turned and stopping is comfortable
@@ -289,8 +291,10 @@ class Traffic:
         lstate = np.where(li >= 0, light_state[np.maximum(li, 0)], GREEN)
         can_stop = rem > self.speed ** 2 / (2 * 3.0) + 1.0
         self.granted &= ~((lstate != GREEN) & can_stop & (li >= 0))
-        want = town.is_connector[nxt] & ~self.granted & (rem < np.maximum(GRANT_RANGE,
-                                                                          self.speed * 2.5))
+        # a vehicle queued behind another asks only once it is first in line: a grant held
+        # from behind the ego would make the ego yield to a car that waits for it (deadlock)
+        want = town.is_connector[nxt] & ~self.granted & ~queued & (
+            rem < np.maximum(GRANT_RANGE, self.speed * 2.5))
         if not want.any():
             return
         held = self._holders(ego_lane, ego_next)

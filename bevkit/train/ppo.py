@@ -37,7 +37,8 @@ region (alpha or beta stuck at 1, where the mode sits at an end of the range); t
 fixed-width target has its optimum at the target and keeps both above 1. The measurement
 vector holds the previous step's controls, which in the expert's own driving predict its next
 action almost perfectly; a policy that learns to copy them never leaves a stop ("copycat"), so
-half of the imitation samples get random controls in the measurements. ``bc_coef > 0`` keeps
+a share ``bc_control_dropout`` of the imitation samples gets random controls in the
+measurements. ``bc_coef > 0`` keeps
 that KL in the PPO loss. The warm start's environment
 steps and time count in the run's budget and are reported (``state["bc"]``).
 
@@ -109,6 +110,7 @@ class PPOConfig:
     bc_lr: float = 5e-4
     bc_concentration: float = 20.0    # alpha + beta of the Beta target around the expert's x
     bc_coef: float = 0.0              # weight of the expert log-likelihood during PPO
+    bc_control_dropout: float = 0.5   # share of imitation samples whose previous controls are noise
 
 
 PRESETS = {
@@ -121,7 +123,7 @@ PRESETS = {
     "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=1e-4,
                      target_kl=0.02, total_steps=3_000_000, max_minutes=60.0, vector="sync",
                      torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600,
-                     bc_steps=24_000, bc_rounds=3, bc_epochs=3, bc_lr=1e-3, bc_coef=0.5),
+                     bc_steps=24_000, bc_rounds=3, bc_epochs=3, bc_lr=1e-3, bc_coef=1.0),
     "tiny": PPOConfig(preset="tiny", n_envs=2, n_steps=64, batch_size=64, n_epochs=2, lr=3e-4,
                       target_kl=0.05, total_steps=256, max_minutes=0.0, vector="sync",
                       torch_threads=1, eval_every=0, eval_episodes=1, eval_steps=50),
@@ -136,8 +138,17 @@ def get_ppo_config(preset: str, **changes) -> PPOConfig:
         if v is not None:
             if not hasattr(cfg, k):
                 raise BevkitError(f"unknown PPO setting '{k}'")
-            setattr(cfg, k, type(getattr(cfg, k))(v) if not isinstance(
-                getattr(cfg, k), tuple) else tuple(v))
+            kind = type(getattr(cfg, k))
+            try:
+                if kind is tuple:
+                    v = tuple(x for x in v.split(",") if x) if isinstance(v, str) else tuple(v)
+                elif kind is int and isinstance(v, str):
+                    v = int(float(v)) if float(v).is_integer() else int(v)   # 48e3 is fine
+                else:
+                    v = kind(v)
+            except ValueError:
+                raise BevkitError(f"PPO setting '{k}' needs a {kind.__name__}, got '{v}'") from None
+            setattr(cfg, k, v)
     return cfg
 
 
@@ -337,8 +348,8 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
                 meas = D_meas[mb].clone()
                 # the measurements hold the previous step's controls, which predict the expert's
                 # next action almost perfectly in its own driving (a policy that copies them
-                # never starts from a stop); half the samples get random ones instead
-                drop = torch.rand(len(mb)) < 0.5
+                # never starts from a stop); a share of the samples gets random ones instead
+                drop = torch.rand(len(mb)) < ppo.bc_control_dropout
                 meas[drop, 0] = torch.rand(int(drop.sum()))              # throttle [0, 1]
                 meas[drop, 1] = torch.rand(int(drop.sum())) * 2 - 1      # steer [-1, 1]
                 meas[drop, 2] = torch.rand(int(drop.sum()))              # brake [0, 1]
@@ -368,6 +379,17 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
 
 # ---------------------------------------------------------------------------------------------
 # the training loop
+
+BUDGET_FIELDS = ("total_steps", "max_minutes")     # may change when a run is resumed
+
+
+def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
+    """'name saved -> now' for every hyper-parameter (except the budget) that differs; a run
+    saved before the hyper-parameters were kept in last.pt is not checked."""
+    now = _jsonable(ppo)
+    return [f"{k} {saved[k]} -> {now[k]}" for k in sorted(saved or {})
+            if k in now and k not in BUDGET_FIELDS and saved[k] != now[k]]
+
 
 def _jsonable(cfg: PPOConfig) -> dict:
     d = dataclasses.asdict(cfg)
@@ -405,12 +427,21 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
              "episodes": 0, "resumes": 0, "curve": [], "evals": []}
     ckpt = out / "last.pt"
     if ckpt.exists():
-        saved = torch.load(ckpt, weights_only=True)
-        meta = saved["meta"]
+        from bevkit.models.checkpoint import load_checkpoint
+        saved = load_checkpoint(ckpt, "delete it to start the run over")
+        meta = saved.get("meta") if isinstance(saved, dict) else None
+        if not isinstance(meta, dict) or "obs" not in meta:    # e.g. a perception run's last.pt
+            raise BevkitError(f"{ckpt} is not the resume state of a PPO run; choose another --out")
         if meta["obs"] != obs or meta["preset"] != ppo.preset or int(meta["seed"]) != seed:
             raise BevkitError(
                 f"{out} holds a run with --obs {meta['obs']} --preset {meta['preset']} --seed "
                 f"{meta['seed']}; resume it with those or choose another --out")
+        changed = _changed_hyperparameters(meta.get("ppo"), ppo)
+        if changed:
+            raise BevkitError(
+                f"{out} was trained with other hyper-parameters ({', '.join(changed)}); resume "
+                f"it with the same --hp settings (only the budget, --steps and --minutes, may "
+                f"change) or choose another --out")
         policy.load_state_dict(saved["policy"])
         opt.load_state_dict(saved["optimizer"])
         state.update(saved["state"])
@@ -440,7 +471,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
 
     o, infos = envs.reset(seed=[seed * 10_000 + state["resumes"] * 1000 + i for i in range(N)])
     t_bc = time.perf_counter()
-    if ppo.bc_steps > 0 and not state.get("bc"):
+    warm_started_now = ppo.bc_steps > 0 and not state.get("bc")
+    if warm_started_now:
         o, infos, state["bc"] = imitation_warmstart(policy, envs, o, infos, ppo, seed, progress)
         if ppo.eval_every:
             policy.eval()
@@ -471,7 +503,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         state["elapsed_s"] = elapsed0 + time.perf_counter() - t_start
         tmp = out / "last.pt.tmp"
         torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(),
-                    "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed")},
+                    "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed",
+                                                                  "ppo")},
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(ckpt)
         save_agent(out / "agent", policy, {**meta, "training": {
@@ -479,6 +512,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             "last_eval": state["evals"][-1] if state["evals"] else None})
         write_curve(out, state)
 
+    if warm_started_now:
+        save()              # an interruption from here on resumes after the warm start
     stopped = "total_steps"
     while state["global_step"] < ppo.total_steps:
         if elapsed0 + time.perf_counter() - t_start >= budget_s:
@@ -643,11 +678,28 @@ def write_curve(out: Path, state: dict) -> None:
     plt.close(fig)
 
 
+def parse_hyperparameters(items) -> dict:
+    """``["bc_steps=48000", "lr=3e-4"]`` -> {"bc_steps": "48000", ...} (typed by get_ppo_config)."""
+    out = {}
+    for item in items or []:
+        name, sep, value = str(item).partition("=")
+        name = name.strip()
+        if not sep or not name or not value.strip():
+            raise BevkitError(f"--hp expects NAME=VALUE (e.g. bc_steps=48000), got '{item}'")
+        if name not in PPOConfig.__dataclass_fields__ or name == "preset":
+            fields = ", ".join(f for f in PPOConfig.__dataclass_fields__ if f != "preset")
+            raise BevkitError(f"--hp: unknown PPO hyper-parameter '{name}'; choose from {fields}")
+        out[name] = value.strip()
+    return out
+
+
 def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int | None = None,
-                  max_minutes: float | None = None, progress: bool = True) -> dict:
-    """What `bevkit train ppo` runs."""
+                  max_minutes: float | None = None, progress: bool = True,
+                  hyperparameters=None) -> dict:
+    """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides."""
     from bevkit.env.pipelines import Pipeline
     Pipeline(obs).check_available()
-    ppo = get_ppo_config(preset, total_steps=total_steps, max_minutes=max_minutes)
+    changes = parse_hyperparameters(hyperparameters)
+    ppo = get_ppo_config(preset, total_steps=total_steps, max_minutes=max_minutes, **changes)
     os.environ.setdefault("OMP_NUM_THREADS", str(ppo.torch_threads))
     return train(ppo, obs=obs, seed=seed, out=out, progress=progress)

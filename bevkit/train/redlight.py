@@ -69,8 +69,7 @@ PRESETS = {
 
 def class_balance(root, split: str = "train") -> dict:
     """Frames and red-light positives of a split, from the ``red_light`` column (pyarrow only)."""
-    import pyarrow.parquet as pq
-    from bevkit.data.dataset import read_episodes
+    from bevkit.data.dataset import open_shard, read_episodes
     root = Path(root)
     ep = read_episodes(root).to_pydict()
     keep = [k for k in range(len(ep["episode_id"])) if split == "all" or ep["split"][k] == split]
@@ -79,7 +78,7 @@ def class_balance(root, split: str = "train") -> dict:
     for k in keep:
         by_shard.setdefault(ep["shard"][k], []).append(k)
     for shard, ks in by_shard.items():
-        lab = pq.read_table(root / shard, columns=["red_light"]).column("red_light")
+        lab = open_shard(root / shard).read(columns=["red_light"]).column("red_light")
         lab = np.asarray(lab.to_numpy(zero_copy_only=False), bool)
         for k in ks:
             a, n = int(ep["row_start"][k]), int(ep["frames"][k])

@@ -93,9 +93,11 @@ class SimpleBEVTask(Task):
         if tuple(cams.get("names", ())) != S.CAMERA_COLUMNS:
             raise BevkitError(f"SimpleBEV needs the cameras {S.CAMERA_COLUMNS}; the dataset has "
                               f"{cams.get('names')}")
-        bad = [c for c in self.cfg.classes if c not in meta.get("bev", {}).get("layers", ())]
+        layers = meta.get("bev", {}).get("layers", ())
+        bad = [c for c in self.cfg.classes if c not in layers]
         if bad:
-            raise BevkitError(f"the dataset records no BEV layer {bad}")
+            raise BevkitError(f"the dataset records no BEV layer {bad}; choose --classes from "
+                              f"{', '.join(layers)}")
         self.rig = CameraRig.from_dict(cams["calibration"])
         self.flip = mirror_symmetric(self.rig)
 

@@ -16,7 +16,11 @@ augments, computes the loss and accumulates the validation metric; the loop does
 - resume: ``last.pt`` holds model, optimiser, step, elapsed time, RNG states and the curve; the
   sampler order is a pure function of (seed, epoch), so a resumed run skips exactly the batches
   it had consumed and sees the same data in the same order;
-- a tqdm bar with loss and samples/s, ``curve.csv`` and ``curve.png``.
+- a tqdm bar with loss and samples/s, ``curve.csv`` and ``curve.png``;
+- DistributedDataParallel under ``torchrun`` (gloo on the CPU, nccl on GPUs; see
+  docs/ddp.md): ``batch_size`` is per process, rank r trains on the r-th slice of every global
+  batch of the same order, rank 0 alone validates and writes the run folder. Without
+  ``WORLD_SIZE`` none of it runs and a run is what it was.
 
 Run folder (``--out``)::
 
@@ -32,8 +36,10 @@ Run folder (``--out``)::
 from __future__ import annotations
 
 import abc
+import atexit
 import csv
 import dataclasses
+import datetime
 import hashlib
 import json
 import math
@@ -158,20 +164,37 @@ def _loader(ds, batch_size, sampler, num_workers):
 
 
 class _EpochSampler(torch.utils.data.Sampler):
-    """RowGroupShuffleSampler for one epoch, skipping the first ``skip`` indices (resume)."""
+    """RowGroupShuffleSampler for one epoch, skipping the first ``skip`` indices (resume).
 
-    def __init__(self, base, epoch: int, skip: int = 0):
+    With ``world`` > 1 (DDP) the epoch's order is cut into global batches of ``batch_size x
+    world`` frames and rank r takes the r-th slice of each: the ranks' batches side by side are
+    the single-process batch of the global size, so the ranks see disjoint frames and the
+    epoch is the same set in the same order. The last, partial global batch (fewer than
+    ``batch_size x world`` frames, other ones each epoch) is dropped so that every rank makes
+    the same number of equal steps. ``skip`` counts global frames."""
+
+    def __init__(self, base, epoch: int, skip: int = 0, batch_size: int = 1, rank: int = 0,
+                 world: int = 1):
         self.base, self.epoch, self.skip = base, epoch, skip
+        self.batch_size, self.rank, self.world = batch_size, rank, world
 
     def __len__(self):
-        return max(0, len(self.base) - self.skip)
+        n = max(0, len(self.base) - self.skip)
+        if self.world == 1:
+            return n
+        return n // (self.batch_size * self.world) * self.batch_size
 
     def __iter__(self):
         self.base.set_epoch(self.epoch)
         it = iter(self.base)
         for _ in range(self.skip):
             next(it)
-        yield from it
+        if self.world == 1:
+            yield from it
+            return
+        rest, g, b = list(it), self.batch_size * self.world, self.batch_size
+        for a in range(0, len(rest) - g + 1, g):
+            yield from rest[a + self.rank * b:a + (self.rank + 1) * b]
 
 
 def val_subset(n: int, k: int) -> list[int]:
@@ -201,20 +224,122 @@ def run_validation(task: Task, model, ds, indices, batch_size: int, device, num_
 
 
 # -------------------------------------------------------------------------------------------------
+# DistributedDataParallel: a few helpers, each a no-op in a single process
+# -------------------------------------------------------------------------------------------------
+def is_distributed() -> bool:
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
+def rank() -> int:
+    return torch.distributed.get_rank() if is_distributed() else 0
+
+
+def world_size() -> int:
+    return torch.distributed.get_world_size() if is_distributed() else 1
+
+
+def is_main() -> bool:
+    return rank() == 0
+
+
+def setup_distributed(device: str | None) -> torch.device:
+    """This process's device. Under torchrun (``WORLD_SIZE`` > 1) the process group starts
+    from torchrun's env:// variables, nccl on GPUs and gloo on the CPU, and each rank takes
+    ``cuda:LOCAL_RANK`` (``--device cuda`` included). The group lives until the process exits
+    (a group destroyed and started again under torchrun hangs), so a second `train` in the
+    same processes, or a group the caller started, is used as it is."""
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 and not is_distributed():
+        return dev
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    if not is_distributed():
+        # rank 0 validates and writes while the others wait in a collective: allow it an hour
+        # (a dead rank is not waited for: torchrun stops the others when one fails)
+        torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo",
+                                             timeout=datetime.timedelta(minutes=60))
+        atexit.register(_teardown)
+    return dev
+
+
+def _teardown():
+    if is_distributed():
+        torch.distributed.destroy_process_group()
+
+
+def wrap_ddp(model, device):
+    """``model`` in DistributedDataParallel (``model`` itself in a single process). DDP
+    averages the gradients in backward and broadcasts rank 0's BatchNorm buffers in forward."""
+    if not is_distributed():
+        return model
+    from torch.nn.parallel import DistributedDataParallel
+    return DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda"
+                                   else None)
+
+
+def _collective_device():
+    if torch.distributed.get_backend() == "nccl":
+        return torch.device("cuda", torch.cuda.current_device())
+    return torch.device("cpu")
+
+
+def agree(x: float) -> float:
+    """Rank 0's ``x`` on every rank. What follows the wall clock (the OneCycle position, the
+    budget stop) must be the same on all ranks, or they step with different learning rates,
+    or one stops while the others wait in an all-reduce."""
+    if not is_distributed():
+        return x
+    t = torch.tensor([float(x)], dtype=torch.float64, device=_collective_device())
+    torch.distributed.broadcast(t, 0)
+    return float(t.item())
+
+
+def mean_over_ranks(t: torch.Tensor) -> torch.Tensor:
+    """The mean of a scalar over the ranks (the loss of the global batch); ``t`` itself in a
+    single process."""
+    if not is_distributed():
+        return t
+    t = t.detach().clone()
+    torch.distributed.all_reduce(t)
+    return t / world_size()
+
+
+def from_main(obj):
+    """Rank 0's ``obj`` on every rank; a barrier too (it returns once rank 0 got there)."""
+    if not is_distributed():
+        return obj
+    box = [obj]
+    torch.distributed.broadcast_object_list(box, 0)
+    return box[0]
+
+
+def augment_rng(seed: int, step: int) -> np.random.Generator:
+    """The augmentation draws of a step: a pure function of (seed, step), and of the rank when
+    there are several, so the ranks do not draw the same flips for their different frames."""
+    key = [seed, step] if world_size() == 1 else [seed, step, rank()]
+    return np.random.default_rng(key)
+
+
+# -------------------------------------------------------------------------------------------------
 # the loop
 # -------------------------------------------------------------------------------------------------
 def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
           progress: bool = True, device: str | None = None, stop_after: int | None = None) -> dict:
     """Train (or resume) ``task`` on the dataset ``data`` into the run folder ``out``.
-    ``stop_after`` stops after that many optimiser steps in this call (tests of resume)."""
+    ``stop_after`` stops after that many optimiser steps in this call (tests of resume).
+    Under torchrun every rank calls this; see `setup_distributed`."""
     from tqdm import tqdm
     from bevkit.data.dataset import BevDataset, RowGroupShuffleSampler, read_meta
+    from bevkit.models.checkpoint import load_checkpoint
 
     data, out = Path(data), Path(out)
     meta = read_meta(data)
     task.check_data(meta)
     fingerprint = dataset_fingerprint(meta)
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = setup_distributed(device)
+    world = world_size()
     torch.set_num_threads(max(1, cfg.threads))
     kw = task.dataset_kwargs()
     train_ds = BevDataset(data, "train", preset=cfg.preset,
@@ -224,6 +349,9 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         raise BevkitError(f"{data}: the train split is empty; collect more episodes")
     if len(val_ds) == 0:
         raise BevkitError(f"{data}: the val split is empty; collect with --val-share > 0")
+    if len(train_ds) < cfg.batch_size * world:
+        raise BevkitError(f"{data}: the train split has {len(train_ds)} frames, fewer than one "
+                          f"global batch ({cfg.batch_size} x {world} processes)")
     val_idx = val_subset(len(val_ds), cfg.val_frames)
 
     torch.manual_seed(cfg.seed)
@@ -240,32 +368,42 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
 
     run = {"task": task.name, "preset": cfg.preset, "train": cfg.to_dict(),
            "model_config": task.model_config(model), "dataset": str(data),
-           "dataset_fingerprint": fingerprint, "seed": cfg.seed, "bevkit_version": __version__}
+           "dataset_fingerprint": fingerprint, "seed": cfg.seed, "bevkit_version": __version__,
+           # train.batch_size is per process; a step averages the gradients of all of them
+           "batch": {"per_process": cfg.batch_size, "processes": world,
+                     "global": cfg.batch_size * world}}
     state = {"step": 0, "epoch": 0, "epoch_pos": 0, "elapsed_s": 0.0, "best": -math.inf,
              "best_step": -1, "curve": [], "vals": [], "resumes": 0}
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
     if last.exists():
-        try:
-            saved = torch.load(last, weights_only=True, map_location=device)
-        except Exception as e:  # noqa: BLE001
-            raise BevkitError(f"{last}: cannot read the resume checkpoint ({type(e).__name__}); "
-                              "delete it to start over") from None
-        prev = saved.get("run", {})
+        saved = load_checkpoint(last, "delete it to start the run over (best.pt keeps the best "
+                                      "weights so far)", map_location=device)
+        prev = saved.get("run") if isinstance(saved, dict) else None
+        if not isinstance(prev, dict) or "task" not in prev:   # e.g. a PPO run's last.pt
+            raise BevkitError(f"{last} is not the resume state of a perception run; "
+                              "choose another --out")
         for key in ("task", "preset", "model_config", "dataset_fingerprint", "seed"):
             if prev.get(key) != json.loads(json.dumps(run[key])):
                 raise BevkitError(
                     f"{out} holds a {prev.get('task')} run with a different '{key}' "
                     f"({prev.get(key)!r}); resume it with the same settings or choose another --out")
+        # the global batch and the frames of each rank follow from the number of processes
+        was = prev.get("batch", {}).get("processes", 1)
+        if was != world:
+            how = "without torchrun" if was == 1 else f"under torchrun with {was} processes"
+            raise BevkitError(f"{out} holds a run trained by {was} process(es), not {world}; "
+                              f"resume it {how} or choose another --out")
         model.load_state_dict(saved["model"])
         opt.load_state_dict(saved["optimizer"])
         state.update(saved["state"])
         state["resumes"] += 1
         torch.set_rng_state(saved["torch_rng"])
-        if progress:
+        if progress and is_main():
             print(f"resuming {out} at step {state['step']}", flush=True)
-    (out / "train.json").write_text(json.dumps({**run, "git_revision": git_revision()},
-                                               indent=2, sort_keys=True))
+    if is_main():
+        (out / "train.json").write_text(json.dumps({**run, "git_revision": git_revision()},
+                                                   indent=2, sort_keys=True))
 
     base_sampler = RowGroupShuffleSampler(train_ds, shuffle=True, seed=cfg.seed,
                                           window=cfg.shuffle_window)
@@ -296,27 +434,32 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
                                    "val_frames": len(val_idx), "git_revision": git_revision()})
         return res
 
+    # the steps go through DDP; validation and checkpoints use the model itself (no 'module.')
+    ddp_model = wrap_ddp(model, device)
     model.train()
-    bar = tqdm(total=cfg.max_steps, initial=state["step"], unit="step", disable=not progress,
-               desc=f"{task.name} {out.name}", dynamic_ncols=True)
+    bar = tqdm(total=cfg.max_steps, initial=state["step"], unit="step",
+               disable=not (progress and is_main()), desc=f"{task.name} {out.name}",
+               dynamic_ncols=True)
     stopped, steps_here, samples_here, t_loop = "max_steps", 0, 0, time.perf_counter()
     loss_ema = None
-    def progress():
-        return max(state["step"] / cfg.max_steps, elapsed() / budget_s)
+    def position():
+        return max(state["step"] / cfg.max_steps, agree(elapsed()) / budget_s)
 
-    while progress() < 1.0:
-        sampler = _EpochSampler(base_sampler, state["epoch"], state["epoch_pos"])
+    while position() < 1.0:
+        sampler = _EpochSampler(base_sampler, state["epoch"], state["epoch_pos"],
+                                cfg.batch_size, rank(), world)
         for batch in _loader(train_ds, cfg.batch_size, sampler, cfg.num_workers):
-            n = len(batch["frame"])
+            n = len(batch["frame"]) * world             # frames in this step, all ranks
             if cfg.augment:
-                batch = task.augment(batch, np.random.default_rng([cfg.seed, state["step"]]))
+                batch = task.augment(batch, augment_rng(cfg.seed, state["step"]))
             batch = _to(batch, device)
-            lr = (one_cycle(progress(), cfg.lr) if cfg.schedule == "onecycle" else cfg.lr)
+            lr = (one_cycle(position(), cfg.lr) if cfg.schedule == "onecycle" else cfg.lr)
             for g in opt.param_groups:
                 g["lr"] = lr
-            loss = task.loss(task.forward(model, batch), batch)
-            if not torch.isfinite(loss):
-                raise BevkitError(f"{task.name}: the loss became {loss.item()} at step "
+            loss = task.loss(task.forward(ddp_model, batch), batch)
+            step_loss = mean_over_ranks(loss.detach())   # so that all ranks stop together
+            if not torch.isfinite(step_loss):
+                raise BevkitError(f"{task.name}: the loss became {step_loss.item()} at step "
                                   f"{state['step']}; lower --lr")
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -327,7 +470,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             state["epoch_pos"] += n
             steps_here += 1
             samples_here += n
-            lv = float(loss.item())
+            lv = float(step_loss.item())
             loss_ema = lv if loss_ema is None else 0.95 * loss_ema + 0.05 * lv
             state["curve"].append({"step": state["step"], "loss": lv,
                                    "lr": lr})
@@ -335,9 +478,10 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             bar.set_postfix(loss=f"{loss_ema:.4f}", best=f"{max(state['best'], 0):.3f}",
                             sps=f"{samples_here / (time.perf_counter() - t_loop):.1f}")
             done = state["step"] >= cfg.max_steps
-            out_of_time = elapsed() >= budget_s
+            out_of_time = agree(elapsed()) >= budget_s
             interrupt = stop_after is not None and steps_here >= stop_after
-            if state["step"] % cfg.val_every == 0 or done or out_of_time:
+            if (state["step"] % cfg.val_every == 0 or done or out_of_time) and is_main():
+                # the other ranks go on to the next step's all-reduce and wait there
                 res = validate()
                 bar.write(f"step {state['step']}: val {task.metric} {res[task.metric]:.4f} "
                           f"(best {state['best']:.4f} at {state['best_step']})")
@@ -351,12 +495,16 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             continue
         break
     bar.close()
-    save_last()
+    if is_main():
+        save_last()
     wall = time.perf_counter() - t_loop
-    return {"out": str(out), "task": task.name, "step": state["step"], "stopped": stopped,
-            "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
-            "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
-            "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds))}
+    # every rank returns rank 0's summary, once the run folder is complete
+    return from_main({
+        "out": str(out), "task": task.name, "step": state["step"], "stopped": stopped,
+        "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
+        "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
+        "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds)),
+        "processes": world})
 
 
 def one_cycle(progress: float, peak: float, pct_start: float = 0.1, div: float = 25.0,
@@ -374,7 +522,9 @@ def save_best(out: Path, model, record: dict) -> None:
     tmp = out / "best.pt.tmp"
     torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, tmp)
     tmp.replace(out / "best.pt")
-    (out / "best.json").write_text(json.dumps(record, indent=2, sort_keys=True, default=float))
+    tmp = out / "best.json.tmp"                  # atomic too: a kill leaves no half file
+    tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=float))
+    tmp.replace(out / "best.json")
 
 
 def write_curve(out: Path, state: dict, metric: str) -> None:
@@ -413,21 +563,38 @@ def write_curve(out: Path, state: dict, metric: str) -> None:
 # -------------------------------------------------------------------------------------------------
 # loading a trained run
 # -------------------------------------------------------------------------------------------------
+def _read_json(path: Path) -> dict:
+    """A JSON object from ``path``, or {} when it is missing or unreadable (for hints only)."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
 def read_record(run: str | Path, task: str | None = None) -> tuple[Path, dict]:
     """(folder, best.json record) of a run folder (or of a best.json path), checking the task."""
     p = Path(run)
     folder = p.parent if p.name in RUN_FILES else p
     rec_path = folder / "best.json"
+    want = f"a run folder of bevkit train {task or 'simplebev|route|redlight'}"
     if not rec_path.is_file():
-        hint = (" (training has not reached its first validation yet)"
-                if (folder / "train.json").exists() else "")
-        raise BevkitError(f"'{folder}' is not a trained bevkit model: no best.json{hint}")
+        if (folder / "agent.json").is_file() or (folder / "agent" / "agent.json").is_file() \
+                or "PPO" in _read_json(folder / "train.json").get("algorithm", ""):
+            hint = " (it holds a PPO driving agent, not a perception model)"
+        elif (folder / "train.json").exists():
+            hint = " (training has not reached its first validation yet)"
+        else:
+            hint = ""
+        raise BevkitError(f"'{folder}' is not a trained bevkit model: no best.json{hint}; "
+                          f"give {want}")
     try:
         rec = json.loads(rec_path.read_text())
     except ValueError as e:
         raise BevkitError(f"{rec_path}: not valid JSON ({e})") from None
     if task is not None and rec.get("task") != task:
-        raise BevkitError(f"'{folder}' holds a {rec.get('task')!r} model, not a {task!r} model")
+        raise BevkitError(f"'{folder}' holds a {rec.get('task')!r} model, not a {task!r} model; "
+                          f"give {want}")
     return folder, rec
 
 
@@ -435,11 +602,8 @@ def load_state(folder: Path) -> dict:
     path = folder / "best.pt"
     if not path.is_file():
         raise BevkitError(f"{folder}: best.pt is missing")
-    try:
-        return torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as e:  # noqa: BLE001
-        raise BevkitError(f"{path}: truncated or corrupt checkpoint ({type(e).__name__}); "
-                          "retrain or restore it") from None
+    from bevkit.models.checkpoint import load_checkpoint
+    return load_checkpoint(path, "retrain the run or restore the file")
 
 
 def load_weights(model, folder: Path, who: str):
@@ -467,4 +631,5 @@ def default_threads() -> int:
 
 __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read_record",
            "load_state", "load_weights", "write_outputs", "dataset_fingerprint", "save_best",
-           "write_curve"]
+           "write_curve", "is_distributed", "rank", "world_size", "is_main", "setup_distributed",
+           "wrap_ddp", "agree", "mean_over_ranks", "from_main", "augment_rng"]
