@@ -211,7 +211,9 @@ def cmd_train_supervised(args) -> int:
     if args.train_command == "simplebev":
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
     elif args.train_command == "redlight":
-        opts = {"data": args.data}      # to count the train split's positives
+        opts = {"data": args.data,      # to count the train split's positives
+                "cameras": _cameras(args.cameras), "calib_episodes": args.calib_episodes,
+                "out": args.out}        # a resume keeps the cameras the run records
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
@@ -219,6 +221,15 @@ def cmd_train_supervised(args) -> int:
     summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=device)
     print(json.dumps(summary))
     return 0
+
+
+def _cameras(text):
+    if text is None:
+        return None
+    cams = [c.strip() for c in text.split(",") if c.strip()]
+    if not cams:
+        raise BevkitError(f"--cameras '{text}' names no camera; give e.g. cam_front,cam_right")
+    return cams
 
 
 def _classes(text):
@@ -359,6 +370,13 @@ def build_parser() -> argparse.ArgumentParser:
                            help="comma-separated BEV layers (default: the thesis' 4 classes)")
             p.add_argument("--pos-weight", action="append", metavar="CLASS=W",
                            help="override a class's BCE pos_weight, repeatable")
+        if name == "redlight":
+            p.add_argument("--cameras", metavar="CAM,CAM",
+                           help="dataset cameras to read (default: the preset's; cpu "
+                                "cam_front,cam_right, paper cam_front; a resume keeps the run's)")
+            p.add_argument("--calib-episodes", type=_non_negative(int),
+                           help="train episodes held out to calibrate the decision threshold "
+                                "(default: the preset's, cpu 6; 0: the training frames)")
         p.add_argument("--steps", type=_positive(int),
                        help="optimiser steps (default: the preset's)")
         p.add_argument("--minutes", type=_non_negative(float),

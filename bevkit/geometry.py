@@ -25,6 +25,12 @@ _WGS84_A = 6378137.0
 _WGS84_E2 = 6.69437999014e-3
 
 
+def clip_scalar(x, lo, hi) -> float:
+    """``float(np.clip(x, lo, hi))`` for one number, without numpy's per-call overhead (the same
+    result, signed zeros and NaN included: both keep x when lo <= x <= hi)."""
+    return float(min(max(x, lo), hi))
+
+
 def wrap_angle(a):
     """Wrap radians to [-pi, pi)."""
     w = (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
@@ -137,19 +143,29 @@ def box_corners(xy, yaw, length, width) -> np.ndarray:
     hl = np.atleast_1d(np.asarray(length, dtype=np.float64)) / 2
     hw = np.atleast_1d(np.asarray(width, dtype=np.float64)) / 2
     c, s = np.cos(yaw), np.sin(yaw)
-    lx = np.stack([hl, hl, -hl, -hl], -1)
-    ly = np.stack([hw, -hw, -hw, hw], -1)
+    # the same arithmetic as stacking [hl, hl, -hl, -hl] etc., with fewer small-array calls
+    # (this runs several times per world step)
+    lx = hl[:, None] * _SIGN_L
+    ly = hw[:, None] * _SIGN_W
     x = xy[:, None, 0] + c[:, None] * lx - s[:, None] * ly
     y = xy[:, None, 1] + s[:, None] * lx + c[:, None] * ly
-    return np.stack([x, y], -1)
+    out = np.empty(x.shape + (2,))
+    out[..., 0] = x
+    out[..., 1] = y
+    return out
+
+
+_SIGN_L = np.array([1.0, 1.0, -1.0, -1.0])
+_SIGN_W = np.array([1.0, -1.0, -1.0, 1.0])
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Separating-axis test for pairs of convex quads a[i], b[i] (N,4,2) -> (N,) bool."""
-    def axes(q):
-        e = np.roll(q, -1, axis=1) - q
-        return np.stack([-e[..., 1], e[..., 0]], -1)[:, :2]  # two independent normals per box
-    ax = np.concatenate([axes(a), axes(b)], axis=1)  # (N,4,2)
+    # two independent edge normals per box, (N,4,2): edges 0->1 and 1->2 of a, then of b
+    ax = np.empty((len(a), 4, 2))
+    for q, k in ((a, 0), (b, 2)):
+        ax[:, k:k + 2, 0] = -(q[:, 1:3, 1] - q[:, 0:2, 1])
+        ax[:, k:k + 2, 1] = q[:, 1:3, 0] - q[:, 0:2, 0]
     pa = np.einsum("nkd,njd->nkj", ax, a)
     pb = np.einsum("nkd,njd->nkj", ax, b)
     sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))

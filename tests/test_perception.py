@@ -29,12 +29,8 @@ PIPES = tuple(GT_EQUIVALENT)
 
 
 @pytest.fixture(autouse=True)
-def _one_thread(monkeypatch):
+def _no_models_from_the_environment(monkeypatch):
     monkeypatch.delenv(P.ENV_VAR, raising=False)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,8 @@ def results(tmp_path):
     for exp, rows in (("privileged", [("roach-cpu-s0", 0.8, 0.9, 0.85),
                                       ("roach-cpu-s1", 0.6, 0.8, 0.75)]),
                       ("pred_road_lane", [("roach-cpu-s0", 0.75, 0.85, 0.8)]),
-                      ("tl_flag_measurement", [("tlflag-cpu-s0", 0.02, 0.1, 0.9)])):
+                      ("tl_flag_measurement", [("tlflag-cpu-s0", 0.02, 0.1, 0.9)]),
+                      ("reference", [("autopilot", 0.95, 0.95, 1.0)])):
         d = root / "drive" / exp
         d.mkdir(parents=True)
         for agent, ds, rc, is_ in rows:
@@ -62,6 +63,9 @@ def test_report_tables_exactly(results, capsys):
     assert "The light flag in the measurement vector fails (thesis DS < 0.05): reproduced " \
            "(bevkit 0.020)." in text
     assert "A target heatmap cannot replace the route (thesis DS 0.018): not run." in text
+    # the autopilot is a reference row of its own, not part of any thesis table
+    assert "| reference driver | autopilot | endless-cpu | 0 | 0.950 | 0.950 | 1.000 |" in text
+    assert text.count("autopilot") == 1
 
 
 def test_report_refuses_missing_folder_and_bad_json(tmp_path, results, capsys):

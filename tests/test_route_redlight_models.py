@@ -148,10 +148,10 @@ def test_redlight_parameter_counts():
 
 def test_redlight_tiny_forward_and_resize():
     torch.manual_seed(0)
-    model = rl.build("tiny").eval()
+    model = rl.build("tiny", cameras=["cam_front"]).eval()
     with torch.no_grad():
         out = model(torch.rand(3, 3, 32, 64))
-        resized = model(torch.rand(2, 3, 160, 320))    # the recorded camera size
+        resized = model(torch.rand(2, 1, 3, 160, 320))    # the recorded camera size
     assert out.shape == (3,) and resized.shape == (2,)
     with pytest.raises(BevkitError, match="images"):
         model(torch.rand(1, 4, 32, 64))

@@ -11,15 +11,6 @@ from bevkit.models.simplebev import (SimpleBEV, SimpleBEVConfig, VoxelLifter, bu
 from bevkit.render.camera import default_rig
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # small models on a busy 2-core machine run much faster without thread contention
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # -------------------------------------------------------------------------------------------------
 # shapes and presets
 # -------------------------------------------------------------------------------------------------

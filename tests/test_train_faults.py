@@ -28,14 +28,6 @@ from bevkit.train.supervised import train
 STEPS = 30            # tiny SimpleBEV validates (and writes last.pt) every 10 steps
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("faults") / "tiny"

@@ -21,14 +21,6 @@ from bevkit.sim.sensors import Sensors, targets_in_ego
 from bevkit.sim.town import GREEN, RED
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _cli(*argv, capsys=None):
     rc = main([str(a) for a in argv])
     assert rc == 0, f"bevkit {' '.join(map(str, argv))} returned {rc}"

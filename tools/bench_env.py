@@ -55,6 +55,7 @@ def bench_ppo(updates: int) -> dict:
     ppo.total_steps = updates * ppo.n_steps * ppo.n_envs
     ppo.max_minutes = 0.0
     ppo.eval_every = 0
+    ppo.bc_steps = 0      # the PPO loop as trained (imitation KL included), not the warm start
     p0 = time.process_time()
     with tempfile.TemporaryDirectory() as d:
         s = train(ppo, seed=0, out=d, progress=False)

@@ -139,14 +139,16 @@ def _setup(model_name: str, preset: str, batch: int, device):
 
         model = m.build(preset)
         cfg = model.cfg
-        images = torch.rand(batch, 3, cfg.image_height, cfg.image_width, generator=g)
+        images = torch.rand(batch, cfg.n_cameras, 3, cfg.image_height, cfg.image_width,
+                            generator=g)
         label = (torch.rand(batch, generator=g) < 0.5).float().to(device)
         inputs = (images.to(device),)
 
         def loss_fn(out):
             return m.loss(out, label)
 
-        summary = {"backbone": cfg.backbone, "image_hw": [cfg.image_height, cfg.image_width]}
+        summary = {"backbone": cfg.backbone, "image_hw": [cfg.image_height, cfg.image_width],
+                   "cameras": list(cfg.cameras)}
     else:
         raise SystemExit(f"unknown model {model_name!r}")
     return model.to(device), summary, inputs, loss_fn

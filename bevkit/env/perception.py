@@ -7,10 +7,11 @@ threads is left to the caller) and, per environment step:
 
 1. renders the cameras for the current world state with `bevkit.render.scene.CameraRenderer`
    at the *recorded* resolution (320x160, SPEC 8) and with the calibration the SimpleBEV
-   checkpoint recorded -- all three cameras when SimpleBEV runs, only ``cam_front`` when the
-   red-light classifier alone needs images (rendering is per camera, so the front image is the
-   same bytes either way); a fresh renderer per episode, seeded with the world seed, as the
-   collector does;
+   checkpoint recorded -- all three cameras when SimpleBEV runs, only the cameras the red-light
+   checkpoint reads (its record decides: ``cam_front`` for the thesis' model, ``cam_front`` and
+   ``cam_right`` for the cpu one) when it alone needs images (rendering is per camera, so an
+   image is the same bytes either way); a fresh renderer per episode, seeded with the world
+   seed, as the collector does;
 2. encodes each image as JPEG at the collector's quality (92, `bevkit.data.writer.encode_jpeg`)
    and decodes it exactly as the dataset reader does for training (`decode_camera` =
    `BevDataset._decode` with ``fast_decode=True``: libjpeg's reduced decode when the model size
@@ -19,7 +20,9 @@ threads is left to the caller) and, per environment step:
 3. runs SimpleBEV once on the three cameras batched as ``(1, 3, 3, H, W)`` and keeps the road and
    lane masks (sigmoid >= 0.5); the route model on ``(1, 2, S, S)`` road + lane masks and the
    next five target waypoints (ego frame, from GNSS + compass, ``world.next_targets(5)``); the
-   red-light classifier on the front image (probability >= 0.5 = "affected by a red light").
+   red-light classifier on its cameras, ``(1, N, 3, H, W)`` in the checkpoint's camera order
+   ("affected by a red light" when the probability >= the checkpoint's calibrated threshold,
+   best.json ``threshold``; 0.5 for a checkpoint without one).
 
 Only what the pipeline needs is computed, once per step (a cache per frame). Wall time per
 step is recorded per stage -- ``render`` (cameras + JPEG round trip + resize), ``simplebev``,
@@ -37,7 +40,7 @@ repository root.
 
 A pipeline whose checkpoint is missing or does not fit (`check_model`: SimpleBEV without road
 and lane classes, a BEV size or area other than the env's, a red-light input other than the
-preset's camera size, weights that do not load) is refused before any episode starts, with a
+preset's camera size or a red-light camera the rig does not render, weights that do not load) is refused before any episode starts, with a
 one-line `BevkitError` naming the path and how to fix it.
 """
 
@@ -183,8 +186,15 @@ def check_model(kind: str, path, cfg=None, pipeline: str = "") -> tuple[Path, di
                                      f"{cfg.preset} env's is {bev.size_px} px at "
                                      f"{bev.px_per_m:g} px/m")
         else:
-            if spec.get("model") != "redlight" or spec.get("camera") != "front":
-                raise ValueError("it is not a front-camera red-light classifier")
+            from bevkit.data.schema import CAMERA_COLUMNS
+            from bevkit.models.redlight import spec_cameras
+            cams_read = spec_cameras(spec)
+            if spec.get("model") != "redlight" or not cams_read:
+                raise ValueError("it is not a red-light classifier on named cameras")
+            missing = [c for c in cams_read if c not in CAMERA_COLUMNS]
+            if missing:
+                raise ValueError(f"it reads the camera(s) {missing}; the env's rig renders "
+                                 f"{list(CAMERA_COLUMNS)}")
             cams = getattr(cfg, "cameras", None)
             if cams is not None:
                 hw = (int(mc.get("image_height", -1)), int(mc.get("image_width", -1)))
@@ -297,10 +307,19 @@ class Perception:
         else:
             rig = default_rig(self.recorded_hw[1], self.recorded_hw[0])
         if "redlight" in self.needs:
-            mc = self.records["redlight"]["model_config"]
-            self.sizes["redlight"] = (int(mc["image_width"]), int(mc["image_height"]))
+            from bevkit.train.redlight import threshold_of
+            rec = self.records["redlight"]
+            cfg_rl = self.models["redlight"].cfg        # the checkpoint decides its cameras
+            self.sizes["redlight"] = (cfg_rl.image_width, cfg_rl.image_height)
+            self.rl_cameras = cfg_rl.cameras
+            self.rl_threshold = threshold_of(rec)
+            missing = [c for c in self.rl_cameras if c not in rig.names]
+            if missing:
+                raise _refuse("redlight", self.folders["redlight"],
+                              f"it reads the camera(s) {missing}; the rig renders "
+                              f"{list(rig.names)}", cfg, pipeline)
             if "simplebev" not in self.needs:
-                rig = CameraRig((rig["cam_front"],))
+                rig = CameraRig(tuple(rig[n] for n in self.rl_cameras))
         self.rig = rig
         for cam in rig:
             if (cam.height, cam.width) != self.recorded_hw:
@@ -351,7 +370,7 @@ class Perception:
     # -- per-step outputs ----------------------------------------------------------------------
     def camera_images(self, model: str) -> np.ndarray:
         """uint8 (n_cam, 3, H, W) RGB inputs of ``model`` for the current frame (cameras in the
-        rig's order; only cam_front for the red-light classifier)."""
+        rig's order; the red-light classifier's in its checkpoint's order)."""
         key = ("images", model)
         if key in self._frame:
             return self._frame[key]
@@ -364,7 +383,7 @@ class Perception:
             imgs = self._renderer.render(self._snap, self._world.weather)
             self._frame["jpeg"] = {n: encode_camera(imgs[n]) for n in self.rig.names}
         jpeg = self._frame["jpeg"]
-        names = ("cam_front",) if model == "redlight" else self.rig.names
+        names = self.rl_cameras if model == "redlight" else self.rig.names
         size = self.sizes[model]
         out = np.stack([decode_camera(jpeg[n], size, self.recorded_hw) for n in names])
         out = np.ascontiguousarray(out.transpose(0, 3, 1, 2))
@@ -404,16 +423,17 @@ class Perception:
         return out
 
     def red_light(self) -> bool:
-        """The classifier's "affected by a red light" (probability >= 0.5)."""
+        """The classifier's "affected by a red light" (probability >= its calibrated
+        threshold)."""
         if "red" not in self._frame:
             import torch
             imgs = self.camera_images("redlight")
             t0 = time.perf_counter()
             with torch.no_grad():
-                x = torch.from_numpy(imgs).to(self.device).float().div_(255.0)
+                x = torch.from_numpy(imgs).to(self.device).float().div_(255.0)[None]
                 p = float(torch.sigmoid(self.models["redlight"](x))[0])
             self._time("redlight", t0)
-            self._frame["red"] = p >= 0.5
+            self._frame["red"] = p >= self.rl_threshold
             self._frame["red_p"] = p
         return self._frame["red"]
 

@@ -44,7 +44,7 @@ from gymnasium import spaces
 from bevkit import BevkitError
 from bevkit.config import Config, get_config
 from bevkit.env.pipelines import Pipeline
-from bevkit.geometry import BevGrid, wrap_angle
+from bevkit.geometry import BevGrid, clip_scalar, wrap_angle
 from bevkit.render.bev import BevRenderer, LayerHistory, colourise
 from bevkit.sim.ego import Control
 from bevkit.sim.layouts import TOWNS
@@ -98,7 +98,7 @@ def route_frame(world) -> tuple[float, float, float]:
         L2 = float(seg @ seg)
         if L2 < 1e-9:
             continue
-        t = float(np.clip((p - win[a]) @ seg / L2, 0.0, 1.0))
+        t = clip_scalar((p - win[a]) @ seg / L2, 0.0, 1.0)
         q = win[a] + t * seg
         d = float(np.hypot(*(p - q)))
         if best is None or d < best[0] - 1e-9:
@@ -175,7 +175,7 @@ def hazard_speed(d: float, d0: float) -> float:
     """6 * clip(d - d0, 0, 5) / 5."""
     if not math.isfinite(d):
         return V_MAX_DES
-    return V_MAX_DES * float(np.clip(d - d0, 0.0, HAZARD_RAMP_M)) / HAZARD_RAMP_M
+    return V_MAX_DES * clip_scalar(d - d0, 0.0, HAZARD_RAMP_M) / HAZARD_RAMP_M
 
 
 def desired_speed(hazards: dict) -> float:
@@ -204,7 +204,7 @@ def reward_terms(world, steer: float, prev_steer: float, reason: str = "",
 
 def action_to_control(action) -> Control:
     acc, steer = float(action[0]), float(action[1])
-    acc, steer = float(np.clip(acc, -1, 1)), float(np.clip(steer, -1, 1))
+    acc, steer = clip_scalar(acc, -1, 1), clip_scalar(steer, -1, 1)
     return Control(steer, acc if acc >= 0 else 0.0, -acc if acc < 0 else 0.0)
 
 
@@ -344,6 +344,10 @@ class RoachEnv(gym.Env):
         layers = self.renderer.layers(snap)
         self._layers = layers
         self.history.push(layers)
+        if self.pipeline.spec == "privileged" and self.perception is None:
+            # the stack as is: built in uint8 straight away (the same bytes as the float path
+            # below, a fraction of the cost)
+            return {"bev": self.history.stack_u8(), "measurements": measurements(self.world)}
         stack = self.history.stack()
         if self.perception is not None:
             self.perception.new_frame(self.world, snap)

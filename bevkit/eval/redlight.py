@@ -1,7 +1,10 @@
 """`bevkit eval redlight`: classification metrics of a red-light run on a dataset split (SPEC 14).
 
-Scores every evaluated frame's front camera (at the model's input size), thresholds the
-probability at 0.5 and reports, from scikit-learn (`bevkit.models.redlight.metrics`): accuracy,
+Scores every evaluated frame's cameras (those the checkpoint reads, at the model's input size;
+a checkpoint reading a camera the dataset lacks is refused), thresholds the probability at 0.5
+*and* at the checkpoint's calibrated threshold (best.json ``threshold``, chosen on train frames
+by `bevkit train redlight`; absent for older checkpoints) and reports for each, from
+scikit-learn (`bevkit.models.redlight.metrics`): accuracy,
 balanced accuracy, precision, recall, F1, AUROC and the confusion matrix ``[[tn, fp], [fn, tp]]``
 (rows true 0/1, columns predicted 0/1) -- overall and per light style of the episode's town:
 *near-side* lights (Town01, Town02: the light stands beside the stop line, on the right of the
@@ -10,9 +13,14 @@ layout's ``light_style`` (`bevkit.sim.layouts`), the town the episode's (`episod
 Balanced accuracy is the mean of the recalls of both classes, so the red-light minority counts
 as much as the majority.
 
+The JSON's top-level ``styles``, ``f1``, ``f1_near`` and ``f1_far`` are at 0.5 (as before);
+``calibrated`` holds the same at the calibrated threshold (None without one). AUROC does not
+depend on the threshold.
+
 Writes into ``--out`` (default: the run folder) ``redlight_<split>.json``, ``redlight_<split>.md``
-(the table) and ``redlight_<split>.png`` (front cameras with label and score: evenly spaced
-frames, then misclassified ones, false negatives and false positives).
+(one table per threshold) and ``redlight_<split>.png`` (the model's cameras side by side with
+label and score: evenly spaced frames, then misclassified ones at the threshold the closed loop
+uses, false negatives and false positives).
 """
 
 from __future__ import annotations
@@ -56,22 +64,22 @@ def per_style_metrics(labels, scores, styles, threshold: float = 0.5) -> dict:
 
 
 def table(result: dict) -> str:
-    f = (lambda v: "n/a" if v is None else f"{v:.3f}")
-    lines = [f"Red-light classifier, {result['split']} split ({result['frames']} frames), "
-             f"threshold {result['threshold']:.2f}",
-             "",
-             "| lights | frames | red-light frames | accuracy | balanced acc. | precision | "
-             "recall | F1 | AUROC | confusion [[tn, fp], [fn, tp]] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for key, name in (("all", "all"), ("near", f"near-side ({STYLE_TOWNS['near']})"),
-                      ("far", f"far-side ({STYLE_TOWNS['far']})")):
-        m = result["styles"][key]
-        if m is None:
-            lines.append(f"| {name} | 0 | | | | | | | | |")
-            continue
-        lines.append(f"| {name} | {m['n']} | {m['n_pos']} | {f(m['accuracy'])} | "
-                     f"{f(m['balanced_accuracy'])} | {f(m['precision'])} | {f(m['recall'])} | "
-                     f"{f(m['f1'])} | {f(m['auroc'])} | {m['confusion']} |")
+    """The markdown tables: at 0.5, then at the calibrated threshold when there is one."""
+    cams = ", ".join(rl.spec_cameras(result.get("model_spec") or {}) or ("?",))
+    lines = [f"Red-light classifier ({cams}), {result['split']} split "
+             f"({result['frames']} frames)", "", "Threshold 0.50 (uncalibrated):", ""]
+    lines += _style_rows(result["styles"])
+    cal = result.get("calibrated")
+    if cal:
+        c = cal["calibration"] or {}
+        where = ("held-out train episodes" if c.get("held_out") else "train frames seen in "
+                 "training")
+        lines += ["", f"Calibrated threshold {cal['threshold']:.3f} (max F1 on {c.get('frames')} "
+                  f"{where}; used in the closed loop):", ""]
+        lines += _style_rows(cal["styles"])
+    else:
+        lines += ["", "No calibrated threshold (the checkpoint predates calibration); the closed "
+                  "loop uses 0.5."]
     tb = result.get("train_balance")
     if tb:
         lines += ["", f"Train split: {tb['frames']} frames, {tb['positives']} red-light "
@@ -79,14 +87,32 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def example_figure(rows, scale: int = 2) -> np.ndarray:
-    """rows: [(RGB uint8 (H, W, 3), label, score, caption)] -> BGR grid, two per row."""
+def _style_rows(styles: dict) -> list[str]:
+    f = (lambda v: "n/a" if v is None else f"{v:.3f}")
+    lines = ["| lights | frames | red-light frames | accuracy | balanced acc. | precision | "
+             "recall | F1 | AUROC | confusion [[tn, fp], [fn, tp]] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for key, name in (("all", "all"), ("near", f"near-side ({STYLE_TOWNS['near']})"),
+                      ("far", f"far-side ({STYLE_TOWNS['far']})")):
+        m = styles[key]
+        if m is None:
+            lines.append(f"| {name} | 0 | | | | | | | | |")
+            continue
+        lines.append(f"| {name} | {m['n']} | {m['n_pos']} | {f(m['accuracy'])} | "
+                     f"{f(m['balanced_accuracy'])} | {f(m['precision'])} | {f(m['recall'])} | "
+                     f"{f(m['f1'])} | {f(m['auroc'])} | {m['confusion']} |")
+    return lines
+
+
+def example_figure(rows, scale: int = 2, threshold: float = 0.5) -> np.ndarray:
+    """rows: [(RGB uint8 (H, W, 3), label, score, caption)] -> BGR grid, two per row; a frame
+    misclassified at ``threshold`` has a red caption bar."""
     tiles = []
     for img, label, score, caption in rows:
         t = cv2.resize(np.ascontiguousarray(img[:, :, ::-1]),
                        (img.shape[1] * scale, img.shape[0] * scale),
                        interpolation=cv2.INTER_NEAREST)
-        wrong = (score >= 0.5) != bool(label)
+        wrong = (score >= threshold) != bool(label)
         bar = np.full((20, t.shape[1], 3), (0, 0, 200) if wrong else (40, 140, 40), np.uint8)
         cv2.putText(bar, f"{caption}  label {int(label)}  score {score:.2f}", (4, 14),
                     cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
@@ -102,8 +128,6 @@ def example_figure(rows, scale: int = 2) -> np.ndarray:
 
 def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 8,
              examples: int = 4, out=None, device=None, progress: bool = True) -> dict:
-    from tqdm import tqdm
-    from torch.utils.data import DataLoader, Subset
     from bevkit.data.dataset import BevDataset, read_meta
     from bevkit.train import redlight as T
     from bevkit.train.supervised import read_record, val_subset
@@ -114,7 +138,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     model, rec = T.load(folder, meta, device=device)
     cfg = model.cfg
     ds = BevDataset(data, split, preset=rec["preset"], fields=("cameras", "red_light"),
-                    cameras=(T.CAMERA,), camera_size=(cfg.image_width, cfg.image_height),
+                    cameras=cfg.cameras, camera_size=(cfg.image_width, cfg.image_height),
                     fast_decode=True)
     if len(ds) == 0:
         raise BevkitError(f"{data}: the {split} split is empty")
@@ -122,17 +146,16 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     style_of = {t: light_style(t) for t in set(ds.ep_town)}
     towns = [ds.ep_town[ds.locate(i)[0]] for i in idx]
     styles = np.array([style_of[t] for t in towns])
-    labels, scores = [], []
-    with torch.no_grad():
-        for batch in tqdm(DataLoader(Subset(ds, idx), batch_size=batch_size),
-                          desc=f"eval redlight {folder.name}", unit="batch",
-                          disable=not progress):
-            x = batch["cameras"][:, 0].to(device).float() / 255.0
-            scores.append(torch.sigmoid(model(x)).cpu().numpy())
-            labels.append(batch["red_light"].numpy())
-    y = (np.concatenate(labels) > 0.5).astype(int)
-    s = np.concatenate(scores).astype(np.float64)
+    y, s = T.score(model, ds, idx, batch_size, device, desc=f"eval redlight {folder.name}",
+                   progress=progress)
     per = per_style_metrics(y, s, styles)
+    calibrated = None
+    if rec.get("threshold") is not None:
+        t = T.threshold_of(rec)
+        cal = per_style_metrics(y, s, styles, t)
+        calibrated = {"threshold": t, "calibration": rec.get("calibration"), "styles": cal,
+                      "f1": cal["all"]["f1"], "f1_near": (cal["near"] or {}).get("f1"),
+                      "f1_far": (cal["far"] or {}).get("f1")}
     balance = None
     train_data = rec.get("dataset")
     for root in (train_data, data):          # the train split of the training dataset
@@ -146,7 +169,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     result = {"ckpt": str(folder), "data": str(data), "split": split, "frames": len(idx),
               "frames_in_split": len(ds), "threshold": 0.5, "styles": per,
               "f1": per["all"]["f1"], "f1_near": (per["near"] or {}).get("f1"),
-              "f1_far": (per["far"] or {}).get("f1"),
+              "f1_far": (per["far"] or {}).get("f1"), "calibrated": calibrated,
               "towns": {t: int(sum(1 for x in towns if x == t)) for t in sorted(set(towns))},
               "style_of_town": style_of, "train_balance": balance,
               "train_step": rec.get("step"), "dataset_fingerprint": rec.get("dataset_fingerprint"),
@@ -157,7 +180,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     out.mkdir(parents=True, exist_ok=True)
     stem = f"redlight_{split}"
     if examples > 0:
-        pred = s >= 0.5
+        used = T.threshold_of(rec)             # the closed loop's threshold
+        pred = s >= used
         show = [int(k) for k in val_subset(len(idx), examples)]
         fn = [int(k) for k in np.flatnonzero((y == 1) & ~pred) if k not in show]
         fp = [int(k) for k in np.flatnonzero((y == 0) & pred) if k not in show]
@@ -174,9 +198,10 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
             e, fr = ds.locate(idx[k])
             kind = "FN" if k in fn else ("FP" if k in fp else "")
             cap = f"{kind} {ds.ep_town[e]} ep {int(ds.ep_id[e])} f {fr}".strip()
-            rows.append((item["cameras"][0].permute(1, 2, 0).numpy(), y[k], float(s[k]), cap))
+            side_by_side = torch.cat(list(item["cameras"]), dim=-1)     # the model's cameras
+            rows.append((side_by_side.permute(1, 2, 0).numpy(), y[k], float(s[k]), cap))
         scale = max(1, 320 // cfg.image_width)
-        cv2.imwrite(str(out / f"{stem}.png"), example_figure(rows, scale))
+        cv2.imwrite(str(out / f"{stem}.png"), example_figure(rows, scale, used))
     write_outputs(out, stem, result)
     return result
 

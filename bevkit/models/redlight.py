@@ -1,12 +1,19 @@
 """Red-light classifier (SPEC 11, thesis 4.3), in one file.
 
 Replaces the privileged stop-zone channels by one binary prediction: "is the ego affected by a
-red light?", from the front camera alone.
+red light?", from the cameras named in the config (``cameras``; the thesis: the front camera).
 
-``forward(images) -> (B,)`` logits, for front-camera images ``(B, 3, H, W)`` floats in [0, 1]
-(ImageNet normalisation happens inside; images of another size are bilinearly resized to the
-config's ``image_height x image_width`` first). The model is one timm backbone built with
-``num_classes=1`` (its own global pooling and a one-unit linear head).
+``forward(images) -> (B,)`` logits, for images ``(B, N, 3, H, W)`` floats in [0, 1], the N
+cameras in the config's order (``(B, 3, H, W)`` is accepted when N is 1; ImageNet normalisation
+happens inside; images of another size are bilinearly resized to the config's ``image_height x
+image_width`` first). The model is one timm backbone built with ``num_classes=1``; every camera
+goes through it (shared weights) to its pooled pre-logit features, and the features of the N
+cameras are *concatenated* before the one-unit linear head (timm's own classifier, widened to
+N x features). Concatenation rather than a max over cameras, because the label depends on
+*where* the light is: a red lamp in the right camera is the ego's own near-side light, while a
+red lamp seen ahead in a near-side town belongs to the other side of the junction; a max would
+make the head blind to which camera saw what. With one camera this is exactly the timm model
+(same weights and state-dict keys), so front-only checkpoints load unchanged.
 
 Presets (input H x W):
 
@@ -20,12 +27,21 @@ Presets (input H x W):
   backbone family of the cpu SimpleBEV.
 * ``tiny``: ``mobilenetv3_small_050`` at 32 x 64, the smallest.
 
+Cameras: ``paper`` and ``cpu`` read ``cam_front`` (the thesis' input); ``tiny`` reads
+``cam_front`` and ``cam_right``, which ``--cameras cam_front,cam_right`` selects at any preset: a
+near-side light stands beside the stop line, so when the ego is in the stop zone its light is
+at about -90 degrees, outside the front camera's 100-degree view and inside the right camera's
+(yaw -60 deg; ``docs/perception.md``). The cpu preset stays front-only until a full two-camera
+run has been measured (the first one, on a shared machine, collapsed).
+
 Nothing is downloaded: ``pretrained`` is ``None`` (random init) or a local weights file that timm
 loads from disk (its 1000-class classifier is dropped because ``num_classes=1``).
 
 :func:`loss` is BCE with logits and ``pos_weight`` 2.0 (SPEC 11); :func:`metrics` reports
 accuracy, precision, recall, F1, AUROC, balanced accuracy and the confusion matrix from
-scikit-learn; :func:`check_compatible` refuses a checkpoint whose :func:`model_spec` differs.
+scikit-learn; :func:`best_threshold` is the F1-maximising decision threshold (the calibration
+of `bevkit.train.redlight`); :func:`check_compatible` refuses a checkpoint whose
+:func:`model_spec` differs.
 """
 
 from __future__ import annotations
@@ -58,8 +74,17 @@ class RedLightConfig:
     image_height: int = 80            # model input (front camera resampled to it)
     image_width: int = 160
     drop_rate: float = 0.0            # dropout before the head (timm ``drop_rate``)
+    # dataset cameras read, in this order; checkpoints written before this field are front-only
+    cameras: tuple[str, ...] = ("cam_front",)
 
     def __post_init__(self):
+        if isinstance(self.cameras, str):
+            self.cameras = (self.cameras,)
+        self.cameras = tuple(self.cameras)
+        if not self.cameras or not all(isinstance(c, str) and c for c in self.cameras) or \
+                len(set(self.cameras)) != len(self.cameras):
+            raise BevkitError(f"RedLightConfig.cameras must be distinct camera names (e.g. "
+                              f"cam_front,cam_right), got {list(self.cameras)!r}")
         for key in ("image_height", "image_width"):
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 16:
@@ -72,8 +97,12 @@ class RedLightConfig:
         """(height, width)."""
         return (self.image_height, self.image_width)
 
+    @property
+    def n_cameras(self) -> int:
+        return len(self.cameras)
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "cameras": list(self.cameras)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "RedLightConfig":
@@ -96,14 +125,21 @@ def _paper(**kw) -> RedLightConfig:
                           drop_rate=0.2, **kw)
 
 
+FRONT_RIGHT = ("cam_front", "cam_right")
+
+
 def _cpu(**kw) -> RedLightConfig:
     h, w = _camera("cpu")         # 80 x 160
+    # front only, as measured (F1 0.680); the first cpu run with FRONT_RIGHT collapsed to a
+    # constant output in 635 shared-machine steps (reports/cpu/redlight/README.md), so the
+    # two-camera input stays an option (--cameras) until a full run shows it is better
     return RedLightConfig(backbone="resnet18", image_height=h, image_width=w, **kw)
 
 
 def _tiny(**kw) -> RedLightConfig:
     h, w = _camera("tiny")        # 32 x 64
-    return RedLightConfig(backbone="mobilenetv3_small_050", image_height=h, image_width=w, **kw)
+    return RedLightConfig(**{"backbone": "mobilenetv3_small_050", "image_height": h,
+                             "image_width": w, "cameras": FRONT_RIGHT, **kw})
 
 
 PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
@@ -137,29 +173,41 @@ def _make_backbone(cfg: RedLightConfig) -> nn.Module:
 
 
 class RedLightClassifier(nn.Module):
-    """``forward(images (B,3,H,W) in [0,1]) -> (B,)`` logits of "affected by a red light"."""
+    """``forward(images (B,N,3,H,W) in [0,1]) -> (B,)`` logits of "affected by a red light"."""
 
     def __init__(self, cfg: RedLightConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or preset_config("cpu")
         self.net = _make_backbone(cfg)
+        if cfg.n_cameras > 1:          # the head reads the cameras' features side by side
+            head = self.net.get_classifier()
+            setattr(self.net, self.net.pretrained_cfg["classifier"],
+                    nn.Linear(cfg.n_cameras * head.in_features, 1))
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
                              persistent=False)
 
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise BevkitError(f"red-light classifier expects images (B, 3, H, W) in [0, 1], got "
+        """(B, N, 3, H, W) (or (B, 3, H, W) for one camera) -> normalised (B * N, 3, h, w)."""
+        n = self.cfg.n_cameras
+        if images.dim() == 4 and n == 1:
+            images = images[:, None]
+        if images.dim() != 5 or tuple(images.shape[1:3]) != (n, 3):
+            raise BevkitError(f"red-light classifier on {n} camera(s) {list(self.cfg.cameras)} "
+                              f"expects images (B, {n}, 3, H, W) in [0, 1], got "
                               f"{tuple(images.shape)}")
-        x = images.float()
+        x = images.flatten(0, 1).float()
         if tuple(x.shape[-2:]) != self.cfg.image_size:
             x = F.interpolate(x, size=self.cfg.image_size, mode="bilinear", align_corners=False,
                               antialias=x.shape[-1] > self.cfg.image_width)
         return (x - self.mean) / self.std
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.net(self.preprocess(images)).squeeze(-1)
+        feats = self.net.forward_head(self.net.forward_features(self.preprocess(images)),
+                                      pre_logits=True)
+        feats = feats.reshape(-1, self.cfg.n_cameras * feats.shape[-1])   # camera-major
+        return self.net.get_classifier()(feats).squeeze(-1)
 
     @torch.no_grad()
     def predict_proba(self, images: torch.Tensor) -> torch.Tensor:
@@ -236,16 +284,54 @@ def metrics(labels, scores, threshold: float = 0.5) -> dict:
     return out
 
 
+def best_threshold(labels, scores) -> float:
+    """The decision threshold (positive when ``score >= threshold``) that maximises F1 on
+    ``labels`` / ``scores``.
+
+    Exact: every distinct score is a candidate cut, F1 = 2 TP / (TP + FP + P) from cumulative
+    counts down the sorted scores. Among equal F1s the highest cut wins (fewer alarms for the
+    same F1). The threshold returned lies halfway between the lowest score kept and the next
+    lower one, so scores a little off the calibration set's do not flip at the boundary.
+    Without positives F1 is 0 at every cut and 0.5 is returned.
+    """
+    y = np.asarray(labels).reshape(-1).astype(bool)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if y.shape != s.shape or y.size == 0:
+        raise BevkitError(f"{y.size} labels for {s.size} scores")
+    if not y.any():
+        return 0.5
+    order = np.argsort(-s, kind="stable")
+    s, y = s[order], y[order]
+    tp = np.cumsum(y)
+    fp = np.cumsum(~y)
+    f1 = 2 * tp / (tp + fp + y.sum())
+    f1[:-1][s[1:] == s[:-1]] = -1.0         # a cut can only fall between distinct scores
+    i = int(np.argmax(f1))
+    if i + 1 == s.size:
+        return float(s[i])
+    t = (s[i] + s[i + 1]) / 2
+    return float(t if s[i + 1] < t <= s[i] else s[i])
+
+
 # -------------------------------------------------------------------------------------------------
 # checkpoint guard
 # -------------------------------------------------------------------------------------------------
 def model_spec(cfg: RedLightConfig) -> dict:
-    """What a checkpoint records so a later load can be checked (JSON-friendly)."""
+    """What a checkpoint records so a later load can be checked (JSON-friendly);
+    ``input_shape`` is per camera."""
     return {"model": "redlight",
             "backbone": cfg.backbone,
             "input_shape": [3, cfg.image_height, cfg.image_width],
-            "camera": "front",
+            "cameras": list(cfg.cameras),
             "classes": ["red_light"]}
+
+
+def spec_cameras(spec: dict) -> tuple[str, ...] | None:
+    """The cameras a checkpoint's spec names; specs written before ``cameras`` existed say
+    ``"camera": "front"``. None when the spec names none."""
+    if spec.get("cameras"):
+        return tuple(spec["cameras"])
+    return ("cam_front",) if spec.get("camera") == "front" else None
 
 
 def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoint") -> None:
@@ -254,4 +340,5 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
-           "metrics", "n_params", "model_spec", "check_compatible", "DEFAULT_POS_WEIGHT"]
+           "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
+           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT"]

@@ -93,6 +93,17 @@ def _apply(affine: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ affine[:, :2].T + affine[:, 2]
 
 
+_NEXT_VERTEX: dict[int, np.ndarray] = {}
+
+
+def _next_vertex(k: int) -> np.ndarray:
+    """[1, 2, ..., k-1, 0], cached (np.roll costs more than the rest of `_edges`)."""
+    nxt = _NEXT_VERTEX.get(k)
+    if nxt is None:
+        nxt = _NEXT_VERTEX[k] = np.roll(np.arange(k), -1)
+    return nxt
+
+
 def _edges(polys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Polygons -> edge starts, ends (E,2) and polygon ids. `polys` is an (N,K,2) array or a
     list of such arrays and of single (K,2) polygons; ids count polygons in that order."""
@@ -106,7 +117,7 @@ def _edges(polys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     a, b, pid, base = [], [], [], 0
     for g in groups:
         n, k = g.shape[:2]
-        nxt = np.roll(np.arange(k), -1)
+        nxt = _next_vertex(k)
         a.append(g.reshape(-1, 2))
         b.append(g[:, nxt].reshape(-1, 2))
         pid.append(np.repeat(np.arange(base, base + n), k))
@@ -176,14 +187,29 @@ def _strip_px(points: np.ndarray, half_w: float) -> np.ndarray | None:
     over the neighbouring segments). None when the polyline has no length."""
     p = np.asarray(points, np.float64)
     if len(p) > 1:
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(p, axis=0), axis=1) > 1e-6])
+        keep = np.empty(len(p), bool)
+        keep[0] = True
+        keep[1:] = _row_norms(p[1:] - p[:-1]) > 1e-6
         p = p[keep]
     if len(p) < 2:
         return None
-    d = np.gradient(p, axis=0)
-    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
-    n = np.stack([-d[:, 1], d[:, 0]], -1)
+    # np.gradient(p, axis=0) written out (same arithmetic, a fifth of the cost): central
+    # differences inside, one-sided at the ends
+    d = np.empty_like(p)
+    d[1:-1] = (p[2:] - p[:-2]) / 2.0
+    d[0] = p[1] - p[0]
+    d[-1] = p[-1] - p[-2]
+    d /= (_row_norms(d) + 1e-12)[:, None]
+    n = np.empty_like(d)
+    n[:, 0] = -d[:, 1]
+    n[:, 1] = d[:, 0]
     return np.concatenate([p + n * half_w, (p - n * half_w)[::-1]])
+
+
+def _row_norms(v: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(v, axis=1) of (N, 2) rows, the same sqrt(x*x + y*y) without its
+    overhead (this runs every frame)."""
+    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
 
 
 def _cut_polyline(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
@@ -414,27 +440,74 @@ def roach_stack(history) -> np.ndarray:
     return out
 
 
+def stack_value_u8(v: float) -> int:
+    """A stack value as an observation stores it: uint8(float32(v) * 255 + 0.5), computed in
+    float32 like the float path (`RoachEnv` before issue 7), so both give the same bytes."""
+    return int((np.array([v], np.float32) * 255.0 + 0.5).astype(np.uint8)[0])
+
+
+_U8_ON = stack_value_u8(1.0)
+_U8_BROKEN = stack_value_u8(LANE_BROKEN_VALUE)
+_U8_TL = tuple(stack_value_u8(v) for v in TL_VALUES)
+
+
+def frame_planes_u8(layers: np.ndarray) -> np.ndarray:
+    """One frame's share of the uint8 ROACH stack, (6, H, W): road, route, lane (solid 255,
+    broken 120), vehicle, pedestrian, stop zones (80 / 170 / 255, the brightest on overlaps)."""
+    lay = np.asarray(layers).astype(bool, copy=False).view(np.uint8)
+    out = np.empty((6,) + lay.shape[1:], np.uint8)
+    np.multiply(lay[[0, 1, 2, 4, 5]], _U8_ON, out=out[:5])   # road, route, lane, veh, ped
+    out[2][lay[3].view(bool)] = _U8_BROKEN
+    # max(red, yellow, green) of the float path; the uint8 map is monotone, so it commutes
+    np.multiply(lay[8], _U8_TL[2], out=out[5])
+    np.maximum(out[5], lay[7] * np.uint8(_U8_TL[1]), out=out[5])
+    np.maximum(out[5], lay[6] * np.uint8(_U8_TL[0]), out=out[5])
+    return out
+
+
 class LayerHistory:
     """Online history for a running episode: push each frame's layers, get the ROACH stack."""
 
     def __init__(self):
+        # [layers, uint8 planes or None]; planes are made once per frame, when first needed
         self._frames: deque = deque(maxlen=HISTORY_OFFSETS[0] + 1)
 
     def reset(self):
         self._frames.clear()
 
     def push(self, layers: np.ndarray) -> None:
-        self._frames.append(layers)
+        self._frames.append([layers, None])
 
     def __len__(self):
         return len(self._frames)
 
-    def stack(self) -> np.ndarray:
+    def _indices(self) -> list[int]:
         n = len(self._frames)
         if n == 0:
             raise ValueError("no frames pushed")
-        idx = history_indices(n - 1, n)
-        return roach_stack([self._frames[i] for i in idx])
+        return history_indices(n - 1, n)
+
+    def stack(self) -> np.ndarray:
+        return roach_stack([self._frames[i][0] for i in self._indices()])
+
+    def stack_u8(self) -> np.ndarray:
+        """The stack as the env's observation stores it: uint8 (15, H, W), byte for byte
+        ``(stack() * 255.0 + 0.5).astype(np.uint8)``, from per-frame planes made once (each
+        frame serves four stacks) instead of a float32 stack per step."""
+        planes = []
+        for i in self._indices():
+            f = self._frames[i]
+            if f[1] is None:
+                f[1] = frame_planes_u8(f[0])
+            planes.append(f[1])
+        cur = planes[-1]
+        out = np.empty((N_ROACH_CHANNELS,) + cur.shape[1:], np.uint8)
+        out[:3] = cur[:3]
+        # channels 3-14 as (vehicle, pedestrian, stop) x 4 frames: one copy per frame
+        per_frame = out[CH_VEHICLE.start:].reshape((3, len(HISTORY_OFFSETS)) + cur.shape[1:])
+        for k, p in enumerate(planes):
+            per_frame[:, k] = p[3:]
+        return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -193,6 +193,26 @@ def findings(iou4, iou2, drive) -> list[str]:
     return out
 
 
+# result folders under drive/ that are not thesis experiments, shown in their own table
+REFERENCE_FOLDERS = {"reference": "reference driver", "diagnostic": "diagnostic"}
+
+
+def reference_table(drive: dict) -> str:
+    """The reference drivers (the autopilot that labels the data) and diagnostics (e.g. an
+    agent right after its imitation warm start), one row per result file."""
+    rows = [(REFERENCE_FOLDERS[exp], r) for exp in REFERENCE_FOLDERS for r in drive.get(exp, [])]
+    if not rows:
+        return ""
+    lines = ["### Reference drivers and diagnostics", "",
+             "| kind | agent | suite | episodes | DS | RC | IS |", "|---|---|---|---|---|---|---|"]
+    for kind, r in rows:
+        m = r["mean"]
+        lines.append(f"| {kind} | {r.get('agent', '?')} | {r.get('suite', '?')} | "
+                     f"{len(r.get('episodes', []))} | {fmt(m['DS'])} | {fmt(m['RC'])} | "
+                     f"{fmt(m['IS'])} |")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(root: Path, preset: str = "cpu") -> str:
     """Assemble ``root/README.md`` from the result files under ``root``; returns the text."""
     root = Path(root)
@@ -231,6 +251,9 @@ def write_report(root: Path, preset: str = "cpu") -> str:
               "std over agents (seeds).", ""]
     for t in TABLE_TITLES:
         parts.append(drive_table(t, drive))
+    ref = reference_table(drive)
+    if ref:
+        parts.append(ref)
     suites = sorted({r.get("suite", "?") for rows in drive.values() for r in rows})
     if suites:
         parts.append(f"Suites: {', '.join(suites)}.\n")

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
+from bevkit.geometry import clip_scalar
+
 MAX_STEER = 0.7            # rad at the front wheel
 MAX_STEER_RATE = 2.5       # rad/s
 THROTTLE_ACC = 4.0         # m/s^2 at full throttle from standstill
@@ -32,8 +34,8 @@ class Control:
     brake: float = 0.0
 
     def clipped(self) -> "Control":
-        return Control(float(np.clip(self.steer, -1, 1)), float(np.clip(self.throttle, 0, 1)),
-                       float(np.clip(self.brake, 0, 1)))
+        return Control(clip_scalar(self.steer, -1, 1), clip_scalar(self.throttle, 0, 1),
+                       clip_scalar(self.brake, 0, 1))
 
     def as_array(self) -> np.ndarray:
         return np.array([self.steer, self.throttle, self.brake], np.float32)
@@ -63,7 +65,8 @@ class EgoVehicle(Vehicle):
         h = dt / substeps
         for i in range(substeps):
             self._localise_now = i == substeps - 1  # once per step is enough
-            step = np.clip(target - self.steering_angle, -MAX_STEER_RATE * h, MAX_STEER_RATE * h)
+            step = clip_scalar(target - self.steering_angle, -MAX_STEER_RATE * h,
+                               MAX_STEER_RATE * h)
             self.steering_angle = float(self.steering_angle + step)
             acc = acceleration_of(self.control, self.speed)
             if self.speed + acc * h < 0:

@@ -35,11 +35,17 @@ def _segments_cross(p0, p1, a, b) -> bool:
     return (o1 * o2 < 0) and (o3 * o4 < 0)
 
 
-def point_in_quads(p, quads: np.ndarray) -> np.ndarray:
-    """Is point p inside each convex quad (Z, 4, 2)?"""
+def quad_edges(quads: np.ndarray) -> np.ndarray:
+    """Edge vectors (Z, 4, 2) of quads, corner k to k + 1 (for `point_in_quads`)."""
+    return np.roll(quads, -1, axis=1) - quads
+
+
+def point_in_quads(p, quads: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
+    """Is point p inside each convex quad (Z, 4, 2)? `edges`: `quad_edges(quads)`, when the
+    quads are fixed (the town's stop zones)."""
     if len(quads) == 0:
         return np.zeros(0, bool)
-    e = np.roll(quads, -1, axis=1) - quads
+    e = quad_edges(quads) if edges is None else edges
     r = p[None, None, :] - quads
     cross = e[..., 0] * r[..., 1] - e[..., 1] * r[..., 0]
     return (cross >= 0).all(-1) | (cross <= 0).all(-1)
@@ -63,11 +69,12 @@ class InfractionMonitor:
         lines = np.array([lt.stop_line for lt in town.lights]).reshape(-1, 2, 2)
         self.stop_mid = lines.mean(1)
         self.stop_reach = np.linalg.norm(lines[:, 0] - lines[:, 1], axis=1) / 2 + 10.0
+        self._zone_edges = quad_edges(town.stop_zones) if len(town.stop_zones) else None
 
     def affected_by_red(self, xy, yaw, light_state) -> bool:
         """The red-light label: inside an active (red) stop zone of a lane it travels along."""
         town = self.town
-        inside = point_in_quads(np.asarray(xy, float), town.stop_zones)
+        inside = point_in_quads(np.asarray(xy, float), town.stop_zones, self._zone_edges)
         if not inside.any():
             return False
         for z in np.flatnonzero(inside):
@@ -82,7 +89,7 @@ class InfractionMonitor:
               route_lanes_allowed, dist_to_route, ego_lane, waiting) -> list[dict]:
         town = self.town
         events = []
-        ego = box_corners(xy, yaw, length, width)
+        ego = None   # the ego's corners, made when something is near enough to hit
         # collisions
         for kind, oxy, oyaw, olen, owid in (
                 ("collision_vehicle", traffic.xy, traffic.yaw, traffic.length, traffic.width),
@@ -96,6 +103,8 @@ class InfractionMonitor:
             near = np.flatnonzero(d < (np.hypot(olen, owid) + math.hypot(length, width)) / 2)
             if near.size == 0:
                 continue
+            if ego is None:
+                ego = box_corners(xy, yaw, length, width)
             oc = box_corners(oxy[near], oyaw[near], olen[near], owid[near])
             hit = near[boxes_overlap(np.repeat(ego, len(near), 0), oc)]
             for k in hit:
@@ -119,11 +128,14 @@ class InfractionMonitor:
                                          or town.road_of_lane[ego_lane] < 0)
         if not in_junction:
             lanes, s, lat = town.lanes.near(xy, 6.0)
-            allowed = np.isin(lanes, route_lanes_allowed)
+            # membership by a lane mask (np.isin sorts both arrays)
+            allowed_mask = np.zeros(len(town.lanes), bool)
+            allowed_mask[route_lanes_allowed] = True
+            allowed = allowed_mask[lanes]
             excess = np.maximum(0, np.abs(lat[allowed]) - town.lanes.width[lanes[allowed]] / 2)
             outside = excess.min() if excess.size else np.inf
             opposite = False
-            if ego_lane >= 0 and ego_lane not in route_lanes_allowed:
+            if ego_lane >= 0 and not allowed_mask[ego_lane]:
                 h = town.lanes.position(np.array([ego_lane]), np.array([0.0]))[1][0]
                 opposite = abs(wrap_angle(yaw - h)) > math.pi / 2
             if outside > OUTSIDE_M or opposite:

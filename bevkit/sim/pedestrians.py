@@ -106,8 +106,8 @@ class Pedestrians:
             road = np.flatnonzero(self.on_road & (self.speed > 0))
             if road.size:  # walkers on the road do not walk into a car in front of them
                 d = vehicle_xy[None, :, :] - self.xy[road, None, :]
-                head = np.stack([np.cos(self.yaw[road]), np.sin(self.yaw[road])], -1)
-                ahead = (d * head[:, None, :]).sum(-1)
+                yaw = self.yaw[road, None]
+                ahead = d[..., 0] * np.cos(yaw) + d[..., 1] * np.sin(yaw)   # along the heading
                 near = (np.hypot(d[..., 0], d[..., 1]) < YIELD_M) & (ahead > 0)
                 speed = speed.copy()
                 speed[road[near.any(1)]] = 0.0
@@ -117,12 +117,15 @@ class Pedestrians:
             e = self.edge[k]
             node = self.town.walk_edges[e][1 if self.dir[k] > 0 else 0]
             self._arrive(k, e, node, light_state, vehicle_xy)
-        waiting = self.speed == 0
-        for k in np.flatnonzero(waiting):  # at a crosswalk: the walk signal, then a look
-            e = self.edge[k]
-            if light_state[self.town.walk_edge_light[e]] == RED and self._clear(
-                    self.xy[k], vehicle_xy, CROSSWALK_CLEAR_M):
-                self.speed[k] = self.speed_pref[k]
+        # at a crosswalk: the walk signal, then a look (all waiting walkers at once; the same
+        # test as `_clear` per walker)
+        wk = np.flatnonzero(self.speed == 0)
+        if wk.size:
+            wk = wk[light_state[self.town.walk_edge_light[self.edge[wk]]] == RED]
+        if wk.size and vehicle_xy is not None and len(vehicle_xy):
+            d = vehicle_xy[None, :, :] - self.xy[wk, None, :]
+            wk = wk[np.hypot(d[..., 0], d[..., 1]).min(1) > CROSSWALK_CLEAR_M]
+        self.speed[wk] = self.speed_pref[wk]
         self.update_pose()
 
     def _arrive(self, k, e_from, node, light_state, vehicle_xy=None):

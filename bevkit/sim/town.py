@@ -93,6 +93,15 @@ class Junction:
     groups: int = 0
 
 
+def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
+    """Mask of the first element of each run of equal keys (np.r_[True, k[1:] != k[:-1]],
+    without np.r_'s overhead)."""
+    m = np.empty(len(sorted_keys), bool)
+    m[:1] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=m[1:])
+    return m
+
+
 class LaneTable:
     """Every lane sampled every SAMPLE_DS metres, flat arrays: the vectorised fast path.
 
@@ -120,6 +129,7 @@ class LaneTable:
         self.width = np.array([ln.width_at(0) for ln in lanes])
         self.speed_limit = np.array([ln.speed_limit for ln in lanes])
         self.step = self.length / (np.diff(self.offsets) - 1)
+        self._last_seg = np.diff(self.offsets) - 2     # index of each lane's last segment
         self._build_index()
 
     def __len__(self):
@@ -138,13 +148,21 @@ class LaneTable:
         self._cell_start = np.searchsorted(self._cell_keys, np.arange(n_cells + 1))
 
     def _candidates(self, xy, rings: int) -> np.ndarray:
+        """Sample indices in the (2 rings + 1)^2 cells around xy (clipped to the grid), cell by
+        cell in key order. The cells of one column have consecutive keys, so their samples are
+        one contiguous run of the sorted index: one slice per column (plain ints; this runs
+        several times per world step and small numpy calls cost more than the work)."""
         c = np.floor(np.asarray(xy) / INDEX_CELL).astype(np.int64) - self.cell_min
-        r = np.arange(-rings, rings + 1)
-        cx = np.clip(c[0] + r, 0, self.cell_shape[0] - 1)
-        cy = np.clip(c[1] + r, 0, self.cell_shape[1] - 1)
-        keys = (np.unique(cx)[:, None] * self.cell_shape[1] + np.unique(cy)[None, :]).ravel()
-        lo, hi = self._cell_start[keys], self._cell_start[keys + 1]
-        spans = [self._cell_order[a:b] for a, b in zip(lo.tolist(), hi.tolist()) if b > a]
+        nx, ny = self.cell_shape
+        cx, cy = int(c[0]), int(c[1])
+        x0, x1 = min(max(cx - rings, 0), nx - 1), max(min(cx + rings, nx - 1), 0)
+        y0, y1 = min(max(cy - rings, 0), ny - 1), max(min(cy + rings, ny - 1), 0)
+        start = self._cell_start
+        spans = []
+        for col in range(x0, x1 + 1):
+            a, b = int(start[col * ny + y0]), int(start[col * ny + y1 + 1])
+            if b > a:
+                spans.append(self._cell_order[a:b])
         return np.concatenate(spans) if spans else np.zeros(0, np.int64)
 
     def position(self, lane: np.ndarray, s: np.ndarray, lateral=0.0):
@@ -152,14 +170,17 @@ class LaneTable:
         lane = np.asarray(lane)
         s = np.clip(np.asarray(s, float), 0.0, self.length[lane])
         f = s / self.step[lane]
-        i0 = np.minimum(f.astype(np.int64), np.diff(self.offsets)[lane] - 2)
+        i0 = np.minimum(f.astype(np.int64), self._last_seg[lane])
         w = (f - i0)[..., None]
         j = self.offsets[lane] + i0
         p = self.pts[j] * (1 - w) + self.pts[j + 1] * w
         h0, h1 = self.heading[j], self.heading[j + 1]
         h = h0 + wrap_angle(h1 - h0) * w[..., 0]
         lat = np.asarray(lateral, float)
-        p = p + lat[..., None] * np.stack([-np.sin(h), np.cos(h)], -1)
+        left = np.empty(h.shape + (2,))      # the left normal (np.stack of it, fewer calls)
+        left[..., 0] = -np.sin(h)
+        left[..., 1] = np.cos(h)
+        p = p + lat[..., None] * left
         return p, h
 
     def near(self, xy, radius: float):
@@ -172,7 +193,7 @@ class LaneTable:
         dist = np.hypot(d[:, 0], d[:, 1])
         lanes = self.lane_of_sample[cand]
         order = np.lexsort((dist, lanes))
-        first = order[np.r_[True, lanes[order][1:] != lanes[order][:-1]]]
+        first = order[_run_starts(lanes[order])]
         first = first[dist[first] < radius + SAMPLE_DS]
         hd = self.heading[cand[first]]
         along = d[first, 0] * np.cos(hd) + d[first, 1] * np.sin(hd)
@@ -196,7 +217,7 @@ class LaneTable:
         dist = np.hypot(d[:, 0], d[:, 1])
         lanes = self.lane_of_sample[cand]
         order = np.lexsort((dist, lanes))
-        first = order[np.r_[True, lanes[order][1:] != lanes[order][:-1]]]
+        first = order[_run_starts(lanes[order])]
         cand, d = cand[first], d[first]
         hd = self.heading[cand]
         t = np.stack([np.cos(hd), np.sin(hd)], -1)

@@ -74,6 +74,8 @@ class Traffic:
         self._on_ring = np.array([bool(town.road_of_lane[i] < 0 and not town.is_connector[i]
                                        and town.lanes.index[i][0].startswith("ring:"))
                                   for i in range(len(T))])
+        # first successor of every lane (-1: none), looked up every step
+        self._succ0 = np.array([succ[0] if succ else -1 for succ in town.successors], np.int64)
         self._ring_entry = np.array([bool(town.is_connector[i] and self._on_ring[
             town.successors[i][0]]) for i in range(len(T))])
         kinds = rng.choice(len(KINDS), size=n, p=[k[1] for k in KINDS])
@@ -91,6 +93,7 @@ class Traffic:
         self.accel = np.zeros(n)
         self.collision_pairs: set[tuple[int, int]] = set()
         self.collisions = 0
+        self._pair_r2 = None      # (n, n) squared pair radii for `_count_collisions`
         self._lc_phase = rng.integers(0, 10, n)
         self._step_i = 0
         self.update_pose()
@@ -193,7 +196,7 @@ class Traffic:
         use = ok & (g < gap)
         gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
         # and one lane further when the next one is a short connector
-        nn = np.array([town.successors[k][0] for k in nxt])
+        nn = self._succ0[nxt]
         i, ok = self._first_blocker(keys, nn, -1e3)
         g = rem + T.length[nxt] + b_s[i]
         use = ok & (g < gap)
@@ -203,8 +206,11 @@ class Traffic:
         # follows the rear of whoever is nearer to the merge point
         close = np.flatnonzero(rem < 40.0)
         if close.size > 1:
+            # only vehicles that share their next lane with another can be in a merge group
+            # (the groups, and the order within each, are those of all close vehicles)
+            shared = np.bincount(nxt[close], minlength=len(T))[nxt[close]] >= 2
             groups: dict[int, list[int]] = {}
-            for k in close:
+            for k in close[shared]:
                 groups.setdefault(int(nxt[k]), []).append(int(k))
             for members in groups.values():
                 if len(members) < 2 or len({int(self.lane[k]) for k in members}) < 2:
@@ -264,9 +270,9 @@ class Traffic:
     def _holders(self, ego_lane, ego_next):
         """Lanes currently held: occupied connectors/ring lanes, granted connectors."""
         town, T = self.town, self.town.lanes
-        held = np.zeros(len(T), np.int64)
-        np.add.at(held, self.lane, 1)
-        np.add.at(held, self.next[self.granted], 1)
+        # counts per lane (np.bincount: the same integers as np.add.at, a fraction of the cost)
+        held = (np.bincount(self.lane, minlength=len(T))
+                + np.bincount(self.next[self.granted], minlength=len(T))).astype(np.int64)
         # vehicles circulating a roundabout hold the ring ahead of them for RING_HOLD_M
         rem = T.length[self.lane] - self.s
         circulating = self._on_ring | self._ring_entry
@@ -309,7 +315,7 @@ class Traffic:
                 continue
             sib = town.siblings[c]
             if sib.size:
-                on_sib = np.isin(self.lane, sib) & (self.s < self.length + 3.0)
+                on_sib = (self.lane[:, None] == sib).any(1) & (self.s < self.length + 3.0)
                 if on_sib.any():
                     continue
             dst = town.successors[c][0]
@@ -360,15 +366,19 @@ class Traffic:
         n = len(self.s)
         if n < 2:
             return
-        d = self.xy[:, None, :] - self.xy[None, :, :]
-        r = (self.length[:, None] + self.length[None, :]) / 2
-        i, j = np.nonzero(np.triu((d ** 2).sum(-1) < r ** 2, 1))
+        if self._pair_r2 is None or len(self._pair_r2) != n:
+            # lengths never change: the pair radii and the upper triangle are made once
+            r = (self.length[:, None] + self.length[None, :]) / 2
+            self._pair_r2 = r ** 2
+            self._upper = np.triu(np.ones((n, n), bool), 1)
+        dx = self.xy[:, None, 0] - self.xy[None, :, 0]
+        dy = self.xy[:, None, 1] - self.xy[None, :, 1]
+        i, j = np.nonzero((dx * dx + dy * dy < self._pair_r2) & self._upper)
         if i.size == 0:
             self.collision_pairs = set()
             return
-        ci = box_corners(self.xy[i], self.yaw[i], self.length[i], self.width[i])
-        cj = box_corners(self.xy[j], self.yaw[j], self.length[j], self.width[j])
-        hit = boxes_overlap(ci, cj)
+        corners = box_corners(self.xy, self.yaw, self.length, self.width)  # row by row
+        hit = boxes_overlap(corners[i], corners[j])
         now = {(int(a), int(b)) for a, b in zip(i[hit], j[hit])}
         self.collisions += len(now - self.collision_pairs)
         self.collision_pairs = now

@@ -105,6 +105,7 @@ class World:
         self.weather = (preset(self.weather_name) if self.weather_name
                         else sample_weather(self.weather_rng))
         self.events: list[dict] = []
+        self._red_cache = None
         self.reading = self.sensors.read(self.ego.position, self.ego.heading, 0.0, self.dt)
         return self
 
@@ -155,12 +156,12 @@ class World:
         T = self.town.lanes
         lanes, ss, vs = [], [], []
         ln, s, lat = T.near(self.ego.position, 2.5)
-        for l, sv, la in zip(ln, s, lat):
-            _, h = T.position(np.array([l]), np.array([sv]))
-            if abs(wrap_angle(self.ego.heading - h[0])) < math.pi / 2:
-                lanes.append(l)
-                ss.append(sv - self.ego.LENGTH / 2)
-                vs.append(self.ego.speed)
+        if len(ln):  # the lanes the ego drives along (all at once: position is elementwise)
+            _, h = T.position(ln, s)
+            along = np.abs(wrap_angle(self.ego.heading - h)) < math.pi / 2
+            lanes = list(ln[along])
+            ss = list(s[along] - self.ego.LENGTH / 2)
+            vs = [self.ego.speed] * len(lanes)
         ln, s = self.peds.road_obstacles()
         lanes += list(ln)
         ss += list(s - 1.0)
@@ -186,9 +187,13 @@ class World:
 
     def _allowed_lanes(self) -> np.ndarray:
         r = self.route
-        lanes = np.unique(r.lanes[max(0, self.progress - 20): self.progress + 60])
-        side = np.concatenate([self.town.left_of[lanes], self.town.right_of[lanes]])
-        return np.unique(np.concatenate([lanes, side[side >= 0]]))
+        lanes = r.lanes[max(0, self.progress - 20): self.progress + 60]
+        # sorted unique lanes and their neighbours, by a mask (np.unique sorts, twice)
+        mask = np.zeros(len(self.town.lanes), bool)
+        mask[lanes] = True
+        for side in (self.town.left_of[lanes], self.town.right_of[lanes]):
+            mask[side[side >= 0]] = True
+        return np.flatnonzero(mask)
 
     def held_crossing_ahead(self, within: int) -> int:
         """Route offset (metres from the last passed point) of the first junction connector
@@ -206,7 +211,7 @@ class World:
     def _waiting(self) -> bool:
         """Legitimately stopped: at a red light, behind a vehicle or pedestrian, or at a
         junction mouth while NPCs hold a connector crossing the ego's."""
-        if self.monitor.affected_by_red(self.ego.position, self.ego.heading, self.light_state):
+        if self.affected_by_red():
             return True
         if self.held_crossing_ahead(10) >= 0:
             return True
@@ -227,8 +232,14 @@ class World:
         return float(self.progress)
 
     def affected_by_red(self) -> bool:
-        return self.monitor.affected_by_red(self.ego.position, self.ego.heading,
-                                            self.light_state)
+        # asked two or three times per step (the blocked rule, the snapshot, pipelines) for
+        # the same pose and lights: remembered by their values
+        key = (float(self.ego.position[0]), float(self.ego.position[1]),
+               float(self.ego.heading), self.light_state.tobytes())
+        if self._red_cache is None or self._red_cache[0] != key:
+            self._red_cache = (key, self.monitor.affected_by_red(
+                self.ego.position, self.ego.heading, self.light_state))
+        return self._red_cache[1]
 
     def next_targets(self, n: int = N_TARGETS):
         """Next n sparse targets: local xy, GNSS, and ego-relative from GNSS + compass."""

@@ -1,10 +1,13 @@
 """`bevkit train redlight`: the red-light classifier on a bevkit dataset (SPEC 11, thesis 4.3).
 
-Input: the front camera only (``cameras=("cam_front",)``), area-resampled by the reader to the
-model's input size (``image_width x image_height`` of the preset's `RedLightConfig`: 320x160 in
-``paper``, 160x80 in ``cpu``, 64x32 in ``tiny``). Label: the recorded ``red_light`` flag, "the ego
-is inside the stop zone of a red light on a lane it travels along" (the simulator's rule,
-`bevkit.sim.infractions.InfractionMonitor.affected_by_red`).
+Input: the dataset cameras named by the model config's ``cameras`` (``paper``: ``cam_front``,
+the thesis' input, and ``cpu``; ``tiny``: ``cam_front`` and ``cam_right``; ``bevkit train redlight
+--cameras ...`` overrides), area-resampled by the reader to the model's input size
+(``image_width x image_height`` of the preset's `RedLightConfig`: 320x160 in ``paper``, 160x80 in
+``cpu``, 64x32 in ``tiny``). A resumed run keeps the cameras (and the calibration episodes) its
+``train.json`` records, so an older front-only run resumes as front-only. Label: the recorded
+``red_light`` flag, "the ego is inside the stop zone of a red light on a lane it travels along"
+(the simulator's rule, `bevkit.sim.infractions.InfractionMonitor.affected_by_red`).
 
 Loss: BCE with logits and ``pos_weight`` 2.0 (`redlight.loss`); AdamW with a OneCycle schedule and
 gradient clipping (the shared loop). The best checkpoint is kept by validation F1 at 0.5
@@ -27,11 +30,23 @@ The draws use the rng the loop passes in, so a run is reproducible; the buffer i
 of ``last.pt``, so a resumed run refills it (not bit-identical to an uninterrupted one).
 ``shuffle_buffer=0`` turns it off. It runs in `augment`, i.e. only with augmentation on.
 
+Threshold calibration: after training, the best checkpoint's decision threshold is the one that
+maximises F1 (`redlight.best_threshold`, one threshold for every town: the model is never told
+the light style) on a calibration subset of the *train* split, never the val split: every
+``CALIB_STRIDE``-th frame of ``calib_episodes`` train episodes held out of training (chosen
+round-robin over the towns so both light styles are in it; cpu 6 of the 54 train episodes).
+With ``calib_episodes=0`` (the tiny preset, whose datasets have one or two train episodes) it
+uses the train frames themselves, which the model has seen, so that threshold is optimistic.
+best.json records ``threshold`` and ``calibration``; `bevkit eval redlight` reports both 0.5
+and this threshold, and the closed loop (`bevkit.env.perception`) uses this one (0.5 for a
+checkpoint without it).
+
 Class balance: red-light frames are a minority (about 13 % of the cpu dataset). When the
 dataset folder is known (``data=...``, which ``bevkit train redlight`` passes), the positives
-of the train split are counted from the ``red_light`` column with plain pyarrow before
-training (a fraction of a second), printed, and recorded in every validation result
-(``train_frames``, ``train_positives``, ``train_positive_share`` in best.json's ``val``).
+of the train split (less the calibration episodes) are counted from the ``red_light`` column
+with plain pyarrow before training (a fraction of a second), printed, and recorded in every
+validation result (``train_frames``, ``train_positives``, ``train_positive_share`` in
+best.json's ``val``).
 """
 
 from __future__ import annotations
@@ -46,7 +61,9 @@ from bevkit import BevkitError
 from bevkit.models import redlight as rl
 from bevkit.train.supervised import Task, TrainConfig
 
-CAMERA = "cam_front"
+# every 2nd frame (0.2 s apart): neighbouring frames are nearly identical
+CALIB_STRIDE = 2
+CALIB_EPISODES = {"paper": 24, "cpu": 6, "tiny": 0}
 
 PRESETS = {
     # paper: efficientnet_b0 at 320x160; ~3 epochs of the 648k-frame paper train split
@@ -67,12 +84,15 @@ PRESETS = {
 }
 
 
-def class_balance(root, split: str = "train") -> dict:
-    """Frames and red-light positives of a split, from the ``red_light`` column (pyarrow only)."""
+def class_balance(root, split: str = "train", exclude=()) -> dict:
+    """Frames and red-light positives of a split (less the episodes ``exclude``), from the
+    ``red_light`` column (pyarrow only)."""
     from bevkit.data.dataset import open_shard, read_episodes
     root = Path(root)
     ep = read_episodes(root).to_pydict()
-    keep = [k for k in range(len(ep["episode_id"])) if split == "all" or ep["split"][k] == split]
+    keep = [k for k in range(len(ep["episode_id"]))
+            if (split == "all" or ep["split"][k] == split)
+            and ep["episode_id"][k] not in set(exclude)]
     frames = positives = 0
     by_shard: dict[str, list[int]] = {}
     for k in keep:
@@ -86,6 +106,66 @@ def class_balance(root, split: str = "train") -> dict:
             positives += int(lab[a:a + n].sum())
     return {"split": split, "frames": frames, "positives": positives,
             "positive_share": positives / frames if frames else 0.0}
+
+
+def calibration_episodes(root, n: int) -> list[int]:
+    """The ``n`` train episodes held out for the threshold calibration: round-robin over the
+    towns (sorted), the lowest episode ids first, so every town (both light styles) is in."""
+    from bevkit.data.dataset import read_episodes
+    if n <= 0:
+        return []
+    ep = read_episodes(Path(root)).to_pydict()
+    by_town: dict[str, list[int]] = {}
+    for k in sorted(range(len(ep["episode_id"])), key=lambda k: ep["episode_id"][k]):
+        if ep["split"][k] == "train":
+            by_town.setdefault(ep["town"][k], []).append(int(ep["episode_id"][k]))
+    total = sum(len(v) for v in by_town.values())
+    if n >= total:
+        raise BevkitError(f"{root}: the threshold calibration holds out {n} train episodes but "
+                          f"the train split has {total}; collect more episodes or pass "
+                          "--calib-episodes 0 (calibrate on the training frames)")
+    picks: list[int] = []
+    for rank in range(max(len(v) for v in by_town.values())):
+        picks += [v[rank] for _, v in sorted(by_town.items()) if rank < len(v)]
+    return sorted(picks[:n])
+
+
+def check_cameras(cameras, available, who: str, where: str) -> None:
+    """Refuse a model that reads a camera ``where`` (the dataset, the rig) does not have."""
+    missing = [c for c in cameras if c not in tuple(available)]
+    if missing:
+        raise BevkitError(f"{who} reads the camera(s) {missing}, which {where} lacks (it has "
+                          f"{list(available)}); use a model trained on those cameras "
+                          f"(`bevkit train redlight --cameras {','.join(available)}`)")
+
+
+def dataset_cameras(meta: dict) -> tuple[str, ...]:
+    return tuple(meta.get("cameras", {}).get("names", ()))
+
+
+def threshold_of(rec: dict) -> float:
+    """A checkpoint record's decision threshold: the calibrated one, else 0.5 (older runs)."""
+    t = rec.get("threshold")
+    return 0.5 if t is None else float(t)
+
+
+@torch.no_grad()
+def score(model, ds, indices, batch_size: int = 16, device="cpu", desc: str = "",
+          progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(labels int 0/1, probabilities float64) of the frames ``indices`` of ``ds``."""
+    from torch.utils.data import DataLoader, Subset
+    from tqdm import tqdm
+    labels, scores = [], []
+    was_training = model.training
+    model.eval()
+    for batch in tqdm(DataLoader(Subset(ds, list(indices)), batch_size=batch_size), desc=desc,
+                      unit="batch", disable=not progress):
+        x = batch["cameras"].to(device).float() / 255.0
+        scores.append(torch.sigmoid(model(x)).float().cpu().numpy())
+        labels.append(batch["red_light"].numpy())
+    model.train(was_training)
+    return ((np.concatenate(labels) > 0.5).astype(int),
+            np.concatenate(scores).astype(np.float64))
 
 
 class ShuffleBuffer:
@@ -138,24 +218,62 @@ class RedLightTask(Task):
         self.data = options.get("data")
         self.balance: dict | None = None
         self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
+        self.calib_episodes = int(options.get("calib_episodes") or 0)
+        self.held_out: list[int] = []
+
+    def canonical_model_config(self, d: dict) -> dict:
+        try:                 # fills fields added since the run started (front-only 'cameras')
+            return rl.RedLightConfig.from_dict(d).to_dict()
+        except (BevkitError, TypeError):
+            return d
 
     def check_data(self, meta: dict) -> None:
-        names = tuple(meta.get("cameras", {}).get("names", ()))
-        if CAMERA not in names:
-            raise BevkitError(f"the red-light classifier needs the camera '{CAMERA}'; the dataset "
-                              f"has {list(names)}")
+        check_cameras(self.cfg.cameras, dataset_cameras(meta), "the red-light classifier",
+                      "the dataset")
         cols = [c.get("name") for c in meta.get("columns", [])]
         if cols and "red_light" not in cols:
             raise BevkitError("the dataset records no 'red_light' column")
         if self.data is not None:
-            self.balance = class_balance(self.data, "train")
+            self.balance = class_balance(self.data, "train",
+                                         calibration_episodes(self.data, self.calib_episodes))
             b = self.balance
             print(f"redlight: train split {b['frames']} frames, {b['positives']} red-light "
                   f"positives ({100 * b['positive_share']:.1f} %), pos_weight "
                   f"{self.pos_weight:g}", flush=True)
 
+    def train_episodes(self, root) -> list[int] | None:
+        from bevkit.data.dataset import read_episodes
+        self.held_out = calibration_episodes(root, self.calib_episodes)
+        if not self.held_out:
+            return None
+        ep = read_episodes(Path(root)).to_pydict()
+        return [int(e) for e, sp in zip(ep["episode_id"], ep["split"])
+                if sp == "train" and int(e) not in self.held_out]
+
+    def finish(self, out: Path, data: Path, device) -> None:
+        """Calibrate best.pt's decision threshold (module docstring) into best.json."""
+        import json
+        from bevkit.data.dataset import BevDataset
+        model, rec = load(out, device=device)
+        ds = BevDataset(data, "train", preset=self.preset, episodes=self.held_out or None,
+                        **self.dataset_kwargs())
+        idx = range(0, len(ds), CALIB_STRIDE)
+        y, s = score(model, ds, idx, device=device)
+        t = rl.best_threshold(y, s)
+        cal = {"split": "train", "stride": CALIB_STRIDE, "frames": len(idx),
+               "positives": int(y.sum()), "held_out": bool(self.held_out),
+               "episodes": self.held_out or "all (seen in training)", "threshold": t,
+               "f1": rl.metrics(y, s, t)["f1"], "f1_at_0.5": rl.metrics(y, s, 0.5)["f1"]}
+        rec.update(threshold=t, calibration=cal)
+        tmp = out / "best.json.tmp"              # atomic, as the loop writes it
+        tmp.write_text(json.dumps(rec, indent=2, sort_keys=True, default=float))
+        tmp.replace(out / "best.json")
+        print(f"redlight: calibrated threshold {t:.3f} on {len(idx)} train frames "
+              f"({cal['positives']} red-light): F1 {cal['f1']:.3f} (at 0.5: "
+              f"{cal['f1_at_0.5']:.3f})", flush=True)
+
     def dataset_kwargs(self) -> dict:
-        return {"fields": ("cameras", "red_light"), "cameras": (CAMERA,),
+        return {"fields": ("cameras", "red_light"), "cameras": self.cfg.cameras,
                 "camera_size": (self.cfg.image_width, self.cfg.image_height),
                 "fast_decode": True}
 
@@ -172,7 +290,7 @@ class RedLightTask(Task):
         return {**batch, "cameras": imgs}
 
     def forward(self, model, batch):
-        x = batch["cameras"][:, 0]
+        x = batch["cameras"]                     # (B, N, 3, H, W), the config's cameras
         if x.dtype == torch.uint8:
             x = x.float() / 255.0
         return model(x)
@@ -200,17 +318,19 @@ class RedLightTask(Task):
 
 
 def expected_spec(input_shape=None) -> dict:
-    """What a red-light checkpoint must record (and, when given, its input (3, H, W))."""
-    exp = {"model": "redlight", "camera": "front", "classes": ["red_light"]}
+    """What a red-light checkpoint must record (and, when given, its input (3, H, W) per
+    camera)."""
+    exp = {"model": "redlight", "classes": ["red_light"]}
     if input_shape is not None:
         exp["input_shape"] = list(input_shape)
     return exp
 
 
-def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
+def load(run, meta: dict | None = None, input_shape=None, device="cpu", cameras=None):
     """(model in eval mode, record) of a trained red-light run. A checkpoint of another model,
-    or one whose input shape (3, H, W) differs from ``input_shape``, is refused; with a dataset
-    ``meta`` the dataset must record the front camera."""
+    or one whose input shape (3, H, W) differs from ``input_shape``, is refused; so is one that
+    reads a camera the dataset of ``meta``, or the camera names ``cameras`` (a rig), lacks.
+    The checkpoint decides its cameras (``model.cfg.cameras``)."""
     from bevkit.models.checkpoint import check_spec
     from bevkit.train.supervised import load_weights, read_record
     folder, rec = read_record(run, "redlight")
@@ -220,10 +340,13 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
     cfg = rl.RedLightConfig.from_dict(rec["model_config"])
     check_spec(spec, {"input_shape": [3, cfg.image_height, cfg.image_width],
                       "backbone": cfg.backbone}, who)
+    if rl.spec_cameras(spec) != cfg.cameras:
+        raise BevkitError(f"{who}: its spec names the cameras {rl.spec_cameras(spec)}, its "
+                          f"model config {list(cfg.cameras)}; the record is inconsistent")
     if meta is not None:
-        names = tuple(meta.get("cameras", {}).get("names", ()))
-        if CAMERA not in names:
-            raise BevkitError(f"{who} needs the camera '{CAMERA}'; the dataset has {list(names)}")
+        check_cameras(cfg.cameras, dataset_cameras(meta), who, "the dataset")
+    if cameras is not None:
+        check_cameras(cfg.cameras, cameras, who, "the camera rig")
     model = rl.RedLightClassifier(replace(cfg, pretrained=None))
     load_weights(model, folder, who)
     return model.to(device).eval(), rec
@@ -232,20 +355,51 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
 SHUFFLE_BUFFER = {"paper": 16384, "cpu": 4096, "tiny": 16}
 
 
+def recorded_choices(out) -> dict:
+    """The cameras and calibration episodes a red-light run folder's ``train.json`` records
+    ({} for a new folder); runs from before these options were front-only and calibrated on
+    their training frames."""
+    import json
+    p = Path(out) / "train.json" if out is not None else None
+    if p is None or not p.is_file():
+        return {}
+    try:
+        run = json.loads(p.read_text())
+    except ValueError:
+        return {}            # the loop refuses the folder with the reason
+    if run.get("task") != "redlight":
+        return {}
+    opts = (run.get("train") or {}).get("options") or {}
+    return {"cameras": list((run.get("model_config") or {}).get("cameras") or ["cam_front"]),
+            "calib_episodes": int(opts.get("calib_episodes") or 0)}
+
+
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
-                    **changes):
+                    cameras=None, calib_episodes=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
-    ``data`` (the dataset folder) lets the task count the train split's positives."""
+    ``data`` (the dataset folder) lets the task count the train split's positives.
+    ``cameras`` and ``calib_episodes`` default to what the run folder ``out`` records when it
+    holds a run (so a resume keeps them), else to the preset's."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
-    opts = {"data": None if data is None else str(data), "model": dict(model or {}),
+    rec = recorded_choices(out)
+    model = dict(model or {})
+    cameras = cameras if cameras is not None else rec.get("cameras")
+    if cameras is not None:
+        model["cameras"] = list(cameras)
+    if calib_episodes is None:
+        calib_episodes = rec.get("calib_episodes", CALIB_EPISODES[preset])
+    opts = {"data": None if data is None else str(data), "model": model,
             "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
-                                  else shuffle_buffer)}
+                                  else shuffle_buffer),
+            "calib_episodes": int(calib_episodes)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
 
 
-__all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "class_balance", "expected_spec", "load",
-           "task_and_config", "CAMERA"]
+__all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
+           "CALIB_STRIDE", "class_balance", "calibration_episodes", "check_cameras",
+           "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
+           "task_and_config", "threshold_of"]

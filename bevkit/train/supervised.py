@@ -114,6 +114,11 @@ class Task(abc.ABC):
     def check_data(self, meta: dict) -> None:
         """Raise a BevkitError if the dataset cannot serve this task."""
 
+    def train_episodes(self, root: Path) -> list[int] | None:
+        """The train-split episode ids to train on (None: all of them); a task may hold some
+        out, e.g. the red-light threshold calibration."""
+        return None
+
     # model
     @abc.abstractmethod
     def build_model(self) -> torch.nn.Module:
@@ -121,6 +126,11 @@ class Task(abc.ABC):
 
     def model_config(self, model) -> dict:
         return model.cfg.to_dict()
+
+    def canonical_model_config(self, d: dict) -> dict:
+        """A recorded model config with the defaults of fields added since, so that a run
+        started before a new field resumes."""
+        return d
 
     @abc.abstractmethod
     def model_spec(self, model, meta: dict) -> dict:
@@ -150,6 +160,9 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def val_result(self, acc) -> dict:
         """(abstract)"""
+
+    def finish(self, out: Path, data: Path, device) -> None:
+        """Called once a run is complete (rank 0), e.g. to calibrate best.json's threshold."""
 
 
 def _to(batch: dict, device) -> dict:
@@ -343,7 +356,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     torch.set_num_threads(max(1, cfg.threads))
     kw = task.dataset_kwargs()
     train_ds = BevDataset(data, "train", preset=cfg.preset,
-                          cache_row_groups=max(3, cfg.shuffle_window + 1), **kw)
+                          cache_row_groups=max(3, cfg.shuffle_window + 1),
+                          episodes=task.train_episodes(data), **kw)
     val_ds = BevDataset(data, "val", preset=cfg.preset, **kw)
     if len(train_ds) == 0:
         raise BevkitError(f"{data}: the train split is empty; collect more episodes")
@@ -384,7 +398,10 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
             raise BevkitError(f"{last} is not the resume state of a perception run; "
                               "choose another --out")
         for key in ("task", "preset", "model_config", "dataset_fingerprint", "seed"):
-            if prev.get(key) != json.loads(json.dumps(run[key])):
+            was = prev.get(key)
+            if key == "model_config" and isinstance(was, dict):
+                was = task.canonical_model_config(was)
+            if was != json.loads(json.dumps(run[key])):
                 raise BevkitError(
                     f"{out} holds a {prev.get('task')} run with a different '{key}' "
                     f"({prev.get(key)!r}); resume it with the same settings or choose another --out")
@@ -497,6 +514,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     bar.close()
     if is_main():
         save_last()
+        if stopped != "stop_after":          # a complete run (an interrupted one resumes)
+            task.finish(out, data, device)
     wall = time.perf_counter() - t_loop
     # every rank returns rank 0's summary, once the run folder is complete
     return from_main({

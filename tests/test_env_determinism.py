@@ -1,0 +1,101 @@
+"""Bit-exact reference for the driving environment (issue 7: speed work must not change a byte).
+
+Each case runs `RoachEnv(preset="cpu")` for a few hundred steps, driven by the autopilot's
+action (``info["expert_action"]``) plus a fixed-seed perturbation, and hashes every
+observation's BEV bytes and measurements, every reward, termination flag and info entry, and
+the world's state hash. The expected digests were computed with the code before the speed-up
+(issue 7); any optimisation must reproduce them exactly. Town01 has near-side lights, Town03
+far-side lights and the roundabout; the training case covers the training terminations (its
+episodes end and reset inside the run).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+
+import numpy as np
+import pytest
+
+from bevkit.env.roach_env import RoachEnv
+
+
+def _feed(h, x) -> None:
+    """Canonical bytes of observations, rewards and info values (nested dicts, lists)."""
+    if isinstance(x, dict):
+        h.update(b"{")
+        for k in sorted(x):
+            h.update(str(k).encode() + b":")
+            _feed(h, x[k])
+        h.update(b"}")
+    elif isinstance(x, (list, tuple)):
+        h.update(b"[")
+        for v in x:
+            _feed(h, v)
+        h.update(b"]")
+    elif isinstance(x, np.ndarray):
+        h.update(f"{x.dtype.str}{x.shape}".encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    elif isinstance(x, (bool, np.bool_)):
+        h.update(b"T" if x else b"F")
+    elif isinstance(x, (int, np.integer)):
+        h.update(b"i%d" % int(x))
+    elif isinstance(x, (float, np.floating)):
+        h.update(b"f" + struct.pack("<d", float(x)))
+    elif isinstance(x, str):
+        h.update(b"s" + x.encode())
+    else:
+        raise TypeError(f"cannot hash {type(x)}")
+
+
+def run_digest(town: str, steps: int, training: bool = False, seed: int = 0) -> str:
+    env = RoachEnv(preset="cpu", towns=[town], training=training, expert=True)
+    rng = np.random.default_rng(seed)
+    h = hashlib.sha256()
+    obs, info = env.reset(seed=seed, options={"town": town})
+    _feed(h, [obs, info, env.world.state_hash()])
+    for i in range(steps):
+        a = info["expert_action"].astype(np.float64)
+        if i % 7 < 2:   # perturbed now and then, so steering changes and lateral offsets occur
+            a = a + rng.normal(0.0, 0.3, 2)
+        if training and i % 80 >= 50:   # swerve off: training terminations, resets
+            a[1] = 0.8
+        a = np.clip(a, -1, 1).astype(np.float32)
+        obs, r, term, trunc, info = env.step(a)
+        _feed(h, [obs, r, term, trunc, info, env.world.state_hash()])
+        if term or trunc:
+            obs, info = env.reset()
+            _feed(h, [obs, info, env.world.state_hash()])
+    return h.hexdigest()
+
+
+EXPECTED = {
+    ("Town01", 300, False): "4c5d856d1a3658ffd2e600ab45c01378cf5489d01d68b09f4136d38a8bc7e43b",
+    ("Town03", 300, False): "1eb9a8a5fa7c1da6f41d8aff52f06d5a092f520008c68a1fc3c107e573ba6061",
+    ("Town03", 200, True): "0f1136a1f64bcf093d700be8b9ffd03752c599ad8dc4dfb4eb053d6e8054f18a",
+}
+
+
+@pytest.mark.parametrize("town,steps,training", list(EXPECTED))
+def test_env_bit_identical(town, steps, training):
+    assert run_digest(town, steps, training) == EXPECTED[(town, steps, training)]
+
+
+def test_uint8_stack_matches_float_path():
+    """`LayerHistory.stack_u8` (the env's fast path) == the float stack x255 rounded, byte for
+    byte, on random layers (overlapping stop zones, broken markings) and a short history."""
+    from bevkit.render.bev import N_LAYERS, LayerHistory
+    rng = np.random.default_rng(3)
+    hist = LayerHistory()
+    for t in range(22):
+        hist.push(rng.random((N_LAYERS, 24, 24)) < 0.4)
+        ref = (hist.stack() * 255.0 + 0.5).astype(np.uint8)
+        assert np.array_equal(hist.stack_u8(), ref), t
+
+
+if __name__ == "__main__":  # prints the digests (to refresh EXPECTED after an intended change)
+    import time
+    for key in EXPECTED:
+        t0 = time.process_time()
+        d = run_digest(*key)
+        print(key, d, f"{time.process_time() - t0:.1f} s cpu")

@@ -1,0 +1,225 @@
+"""Red-light classifier: the camera subset and the calibrated decision threshold (issue 6)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bevkit import BevkitError
+from bevkit.cli import main
+from bevkit.config import get_config
+from bevkit.models import redlight as rl
+from bevkit.train import redlight as T
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(*argv):
+    rc = main([str(a) for a in argv])
+    assert rc == 0, f"bevkit {' '.join(map(str, argv))} returned {rc}"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """3 episodes x 3 s: 0 Town01 (train), 1 Town03 (train), 2 Town01 (val)."""
+    root = tmp_path_factory.mktemp("rlc") / "tiny"
+    _cli("collect", "--out", root, "--episodes", 3, "--seconds", 3, "--preset", "tiny",
+         "--towns", "Town01,Town03", "--val-share", 0.34, "--seed", 0, "--workers", 1,
+         "--quiet")
+    split = json.loads((root / "meta.json").read_text())["counts"]["per_split"]
+    assert split["train"]["frames"] == 60 and split["val"]["frames"] == 30
+    return root
+
+
+@pytest.fixture(scope="module")
+def run2(data, tmp_path_factory):
+    """The tiny preset's front + right model, one train episode held out for calibration."""
+    out = tmp_path_factory.mktemp("rlruns") / "two-cam"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 6, "--calib-episodes", 1)
+    return out
+
+
+# -------------------------------------------------------------------------------------------------
+# the model
+# -------------------------------------------------------------------------------------------------
+def test_two_camera_model_reads_both_cameras_through_one_backbone():
+    torch.manual_seed(0)
+    model = rl.build("tiny").eval()
+    assert model.cfg.cameras == ("cam_front", "cam_right")
+    assert rl.preset_config("paper").cameras == ("cam_front",)        # the thesis' input
+    assert rl.preset_config("cpu").cameras == ("cam_front",)   # until a two-camera run is better
+    one = rl.build("tiny", cameras=["cam_front"])
+    # shared backbone: only the head grows, by one camera's features
+    assert rl.n_params(model) - rl.n_params(one) == model.net.get_classifier().in_features // 2
+    x = torch.rand(3, 2, 3, 32, 64)
+    with torch.no_grad():
+        out = model(x)
+        right = x.clone()
+        right[:, 1] = 1.0 - right[:, 1]
+        front = x.clone()
+        front[:, 0] = 1.0 - front[:, 0]
+        assert out.shape == (3,)
+        assert not torch.allclose(model(right), out)       # the right camera counts
+        assert not torch.allclose(model(front), out)
+        assert model(x[:1]).item() == pytest.approx(out[0].item(), abs=1e-5)  # per sample
+    with pytest.raises(BevkitError, match=r"expects images \(B, 2, 3, H, W\)"):
+        model(torch.rand(2, 3, 32, 64))
+    with pytest.raises(BevkitError, match="distinct camera names"):
+        rl.RedLightConfig(cameras=["cam_front", "cam_front"])
+
+
+def test_closed_loop_feeds_the_cameras_the_checkpoint_reads(run2):
+    """Only cam_front and cam_right reach the model: changing cam_left changes nothing,
+    changing cam_right changes the probability."""
+    from bevkit.env import perception as P
+    per = P.Perception(["redlight"], get_config("tiny"), {"redlight": str(run2)})
+    assert per.rig.names == ("cam_front", "cam_right")
+    rec = json.loads((run2 / "best.json").read_text())
+    assert per.rl_threshold == rec["threshold"]
+    rng = np.random.default_rng(0)
+    base = {c: rng.integers(0, 255, (160, 320, 3), dtype=np.uint8)
+            for c in ("cam_left", "cam_front", "cam_right")}
+
+    def prob(**changed):
+        imgs = {**base, **changed}
+        per._frame = {"jpeg": {c: P.encode_camera(v) for c, v in imgs.items()}}
+        per.red_light()
+        return per._frame["red_p"]
+
+    p0 = prob()
+    assert prob(cam_left=np.zeros((160, 320, 3), np.uint8)) == p0
+    assert prob(cam_right=np.zeros((160, 320, 3), np.uint8)) != p0
+    assert per.camera_images("redlight").shape == (2, 3, 32, 64)
+
+
+# -------------------------------------------------------------------------------------------------
+# the threshold
+# -------------------------------------------------------------------------------------------------
+def test_calibrated_threshold_maximises_f1_like_a_brute_force_sweep():
+    from sklearn.metrics import f1_score
+    assert rl.best_threshold([1, 1, 0, 0, 1, 0], [0.9, 0.4, 0.6, 0.2, 0.7, 0.55]) == \
+        pytest.approx(0.65)       # keep 0.9 and 0.7: F1 0.8 (0.75 when 0.4 is kept too)
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        y = rng.random(300) < rng.uniform(0.05, 0.5)
+        s = np.round(np.clip(0.3 * y + rng.normal(0.4, 0.2, 300), 0, 1), 2)   # with ties
+        t = rl.best_threshold(y, s)
+        sweep = max(f1_score(y, s >= c, zero_division=0) for c in np.unique(s))
+        assert f1_score(y, s >= t, zero_division=0) == pytest.approx(sweep)
+    assert rl.best_threshold([0, 0, 0], [0.2, 0.9, 0.4]) == 0.5           # no positive
+
+
+def test_training_calibrates_on_held_out_train_episodes_and_eval_reports_both(
+        data, run2, tmp_path, capsys):
+    rec = json.loads((run2 / "best.json").read_text())
+    assert rec["model_config"]["cameras"] == ["cam_front", "cam_right"]
+    assert rec["model_spec"]["cameras"] == ["cam_front", "cam_right"]
+    cal = rec["calibration"]
+    assert cal["held_out"] and cal["episodes"] == [0] and cal["split"] == "train"
+    assert cal["frames"] == 15                        # every 2nd frame of episode 0
+    assert rec["val"]["train_frames"] == 30           # episode 0 is not trained on
+    # the recorded threshold is the F1 optimum on those frames
+    from bevkit.data.dataset import BevDataset
+    model, _ = T.load(run2)
+    ds = BevDataset(data, "train", preset="tiny", episodes=[0],
+                    **T.RedLightTask("tiny", {"model": {}}).dataset_kwargs())
+    y, s = T.score(model, ds, range(0, len(ds), T.CALIB_STRIDE))
+    assert rec["threshold"] == pytest.approx(rl.best_threshold(y, s))
+    capsys.readouterr()
+    _cli("eval", "redlight", "--ckpt", run2, "--data", data, "--json", "--threads", 1,
+         "--out", tmp_path, "--examples", 2)
+    res = json.loads(capsys.readouterr().out)
+    assert res["threshold"] == 0.5 and res["styles"]["all"]["threshold"] == 0.5
+    c = res["calibrated"]
+    assert c["threshold"] == pytest.approx(rec["threshold"])
+    assert c["styles"]["all"]["threshold"] == pytest.approx(rec["threshold"])
+    assert c["styles"]["all"]["n"] == res["styles"]["all"]["n"] == 30
+    md = (tmp_path / "redlight_val.md").read_text()
+    assert "Threshold 0.50 (uncalibrated)" in md and "Calibrated threshold" in md
+    assert "cam_front, cam_right" in md
+
+
+# -------------------------------------------------------------------------------------------------
+# older front-only checkpoints, resume, refusals
+# -------------------------------------------------------------------------------------------------
+def test_committed_front_only_checkpoint_loads_and_evaluates(data, tmp_path, capsys):
+    ckpt = REPO / "checkpoints" / "redlight-cpu"
+    model, rec = T.load(ckpt)
+    assert model.cfg.cameras == ("cam_front",) and "cameras" not in rec["model_config"]
+    capsys.readouterr()
+    _cli("eval", "redlight", "--ckpt", ckpt, "--data", data, "--json", "--threads", 1,
+         "--frames", 6, "--examples", 0, "--out", tmp_path)
+    res = json.loads(capsys.readouterr().out)
+    assert res["frames"] == 6 and res["calibrated"] is None
+    assert "No calibrated threshold" in (tmp_path / "redlight_val.md").read_text()
+    from bevkit.env import perception as P
+    per = P.Perception(["redlight"], get_config("cpu"), {"redlight": str(ckpt)})
+    assert per.rig.names == ("cam_front",) and per.rl_threshold == 0.5
+
+
+def test_a_front_only_run_from_before_the_cameras_field_resumes_front_only(data, tmp_path):
+    from bevkit.train.supervised import train
+    out = tmp_path / "old"
+    task, cfg = T.task_and_config("tiny", cameras=["cam_front"], calib_episodes=0,
+                                  max_steps=4, val_every=2, val_frames=4, threads=1)
+    train(task, cfg, data, out, progress=False, stop_after=2)
+    # make the folder look like one written before 'cameras' and calibration existed
+    saved = torch.load(out / "last.pt", weights_only=False)
+    recorded = json.loads((out / "train.json").read_text())
+    for run in (saved["run"], recorded):
+        del run["model_config"]["cameras"]
+        del run["train"]["options"]["calib_episodes"]
+    torch.save(saved, out / "last.pt")
+    (out / "train.json").write_text(json.dumps(recorded))
+    task, cfg = T.task_and_config("tiny", out=out, max_steps=4, val_every=2, val_frames=4,
+                                  threads=1)      # the tiny preset alone would read 2 cameras
+    assert task.cfg.cameras == ("cam_front",) and task.calib_episodes == 0
+    summary = train(task, cfg, data, out, progress=False)
+    assert summary["step"] == 4
+    rec = json.loads((out / "best.json").read_text())
+    assert rec["model_spec"]["cameras"] == ["cam_front"] and "threshold" in rec
+    assert rec["calibration"]["held_out"] is False
+    # asking for other cameras in that folder is refused
+    task, cfg = T.task_and_config("tiny", out=out, cameras=["cam_front", "cam_right"],
+                                  max_steps=4, threads=1)
+    with pytest.raises(BevkitError, match="different 'model_config'"):
+        train(task, cfg, data, out, progress=False)
+
+
+def test_cameras_the_dataset_or_rig_lacks_are_refused(data, run2, tmp_path, capsys):
+    no_right = {"cameras": {"names": ["cam_left", "cam_front"]}}
+    with pytest.raises(BevkitError, match=r"reads the camera\(s\) \['cam_right'\], which the "
+                                          r"dataset lacks"):
+        T.load(run2, meta=no_right)
+    with pytest.raises(BevkitError, match="which the camera rig lacks"):
+        T.load(run2, cameras=("cam_front",))
+    with pytest.raises(BevkitError, match=r"reads the camera\(s\) \['cam_right'\]"):
+        T.RedLightTask("tiny", {"model": {}}).check_data(no_right)
+    # through the CLI, on a copy of the dataset whose meta lacks cam_right
+    lacking = tmp_path / "lacking"
+    shutil.copytree(data, lacking)
+    meta = json.loads((lacking / "meta.json").read_text())
+    meta["cameras"]["names"] = [c for c in meta["cameras"]["names"] if c != "cam_right"]
+    (lacking / "meta.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert main(["eval", "redlight", "--ckpt", str(run2), "--data", str(lacking),
+                 "--threads", "1", "--out", str(tmp_path / "ev")]) == 2
+    assert "which the dataset lacks" in capsys.readouterr().err
+    assert main(["train", "redlight", "--data", str(lacking), "--preset", "tiny", "--out",
+                 str(tmp_path / "r"), "--quiet", "--threads", "1"]) == 2
+    assert "cam_right" in capsys.readouterr().err
+    # the closed loop: a checkpoint reading a camera the env's rig does not render
+    from bevkit.env import perception as P
+    bad = tmp_path / "rear"
+    shutil.copytree(run2, bad)
+    rec = json.loads((bad / "best.json").read_text())
+    rec["model_spec"]["cameras"] = rec["model_config"]["cameras"] = ["cam_front", "cam_rear"]
+    (bad / "best.json").write_text(json.dumps(rec))
+    with pytest.raises(BevkitError, match=r"reads the camera\(s\) \['cam_rear'\]"):
+        P.check_model("redlight", bad, get_config("tiny"), "pred_tl_binary")
