@@ -219,7 +219,9 @@ def cmd_train_supervised(args) -> int:
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
         num_workers=args.workers)
     summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=device)
-    print(json.dumps(summary))
+    from bevkit.train.supervised import is_main
+    if is_main():           # under torchrun every rank returns the summary; one line is printed
+        print(json.dumps(summary))
     return 0
 
 

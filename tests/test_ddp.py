@@ -230,5 +230,5 @@ def test_cli_train_runs_under_torchrun(data, tmp_path):
                   "--nproc_per_node", 2, "-m", "bevkit.cli", "train", "route", "--data", data,
                   "--preset", "tiny", "--steps", 3, "--threads", 1, "--quiet", "--out", out)
     lines = [json.loads(x) for x in stdout.splitlines() if x.startswith("{")]
-    assert len(lines) == 2 and lines[0] == lines[1] and lines[0]["step"] == 3
+    assert len(lines) == 1 and lines[0]["step"] == 3 and lines[0]["processes"] == 2
     assert json.loads((out / "train.json").read_text())["batch"]["global"] == 8
