@@ -12,3 +12,15 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def two_town_tiny_dataset(tmp_path_factory):
+    """2 episodes x 4 s at the tiny preset, Town01 (val) and Town03 (train): 40 frames per
+    split; shared by the DDP and training-fault tests, which must not modify it."""
+    from bevkit.cli import main
+    root = tmp_path_factory.mktemp("two-town") / "tiny"
+    assert main(["collect", "--out", str(root), "--episodes", "2", "--seconds", "4",
+                 "--preset", "tiny", "--towns", "Town01,Town03", "--val-share", "0.5",
+                 "--seed", "1", "--workers", "1", "--quiet"]) == 0
+    return root

@@ -90,13 +90,8 @@ def _cmd(*argv, timeout=180):
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """2 episodes x 4 s, Town01 (val) and Town03 (train): 40 frames per split."""
-    root = tmp_path_factory.mktemp("ddp") / "tiny"
-    assert main(["collect", "--out", str(root), "--episodes", "2", "--seconds", "4",
-                 "--preset", "tiny", "--towns", "Town01,Town03", "--val-share", "0.5",
-                 "--seed", "1", "--workers", "1", "--quiet"]) == 0
-    return root
+def data(two_town_tiny_dataset):
+    return two_town_tiny_dataset
 
 
 @pytest.fixture(scope="module")

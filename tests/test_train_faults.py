@@ -29,12 +29,8 @@ STEPS = 30            # tiny SimpleBEV validates (and writes last.pt) every 10 s
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("faults") / "tiny"
-    assert main(["collect", "--out", str(root), "--episodes", "2", "--seconds", "4",
-                 "--preset", "tiny", "--towns", "Town01,Town03", "--val-share", "0.5",
-                 "--seed", "1", "--workers", "1", "--quiet"]) == 0
-    return root
+def data(two_town_tiny_dataset):
+    return two_town_tiny_dataset
 
 
 @pytest.fixture(scope="module")
