@@ -79,6 +79,18 @@ def lost_worker(ray, err: BaseException) -> bool:
     return isinstance(err, lost)
 
 
+def result(ray, ref, what: str, hint: str = ""):
+    """``ray.get(ref)``; a task whose worker died on every try becomes a one-line BevkitError
+    naming `what` (e.g. "episode 3"), with `hint` after it."""
+    try:
+        return ray.get(ref)
+    except Exception as e:
+        if not lost_worker(ray, e):
+            raise
+        raise BevkitError(f"{what}: its Ray worker died on every try ({type(e).__name__})"
+                          f"{hint}") from None
+
+
 def cancel(ray, refs) -> None:
     """Stop the tasks still running (after an error or Ctrl-C on the driver)."""
     for r in refs:
@@ -89,4 +101,4 @@ def cancel(ray, refs) -> None:
 
 
 __all__ = ["BACKENDS", "RAY_MISSING", "TASK_RETRIES", "check_backend", "import_ray",
-           "ray_cluster", "cluster_cpus", "remote", "lost_worker", "cancel"]
+           "ray_cluster", "cluster_cpus", "remote", "lost_worker", "result", "cancel"]

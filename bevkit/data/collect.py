@@ -696,7 +696,7 @@ def _collect_ray(root, c, workers, todo, first, handle, address):
     this process alone, through the same `_Work.write` as --workers 1: the dataset is
     byte-identical to a one-process collection whatever the cluster, a re-run task (its worker
     died) cannot write twice, and the workers need no shared file system."""
-    from bevkit.distributed import cancel, cluster_cpus, lost_worker, ray_cluster, remote
+    from bevkit.distributed import cancel, cluster_cpus, ray_cluster, remote, result
     with ray_cluster(address, workers) as ray:
         task = remote(ray, _record_task)
         c_dict = asdict(c)
@@ -716,15 +716,9 @@ def _collect_ray(root, c, workers, todo, first, handle, address):
                     done, _ = ray.wait(list(running), num_returns=1)
                     for ref in done:
                         finished[running.pop(ref)] = ref
-                try:
-                    table, record = ray.get(finished.pop(i))
-                except Exception as e:
-                    if not lost_worker(ray, e):
-                        raise
-                    raise BevkitError(
-                        f"episode {i}: its Ray worker died on every try ({type(e).__name__}); "
-                        "the closed shards are kept: run the same command again to finish"
-                    ) from None
+                table, record = result(ray, finished.pop(i), f"episode {i}",
+                                       "; the closed shards are kept: run the same command "
+                                       "again to finish")
                 handle(("frames", int(record["frames"])))
                 work.write(i, table, record)
             work.close()

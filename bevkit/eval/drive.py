@@ -234,7 +234,7 @@ def _run_on_ray(jobs, workers, address, desc, progress) -> list[dict]:
     """`run_episode` as Ray tasks (re-run when a worker dies); results in suite order."""
     from tqdm import tqdm
 
-    from bevkit.distributed import cancel, lost_worker, ray_cluster, remote
+    from bevkit.distributed import cancel, ray_cluster, remote, result
     with ray_cluster(address, workers) as ray:
         task = remote(ray, run_episode)
         index = {task.remote(*j): k for k, j in enumerate(jobs)}
@@ -246,13 +246,7 @@ def _run_on_ray(jobs, workers, address, desc, progress) -> list[dict]:
                     done, running = ray.wait(running, num_returns=1)
                     for ref in done:
                         k = index[ref]
-                        try:
-                            results[k] = ray.get(ref)
-                        except Exception as e:
-                            if not lost_worker(ray, e):
-                                raise
-                            raise BevkitError(f"episode {jobs[k][1]['index']}: its Ray worker "
-                                              f"died on every try ({type(e).__name__})") from None
+                        results[k] = result(ray, ref, f"episode {jobs[k][1]['index']}")
                         bar.update(1)
             except BaseException:
                 cancel(ray, running)
