@@ -1,5 +1,6 @@
 """The ROACH policy and the PPO trainer (issue 7)."""
 
+import json
 import math
 
 import gymnasium as gym
@@ -291,3 +292,50 @@ def test_autopilot_reference_agent_drives_the_suite_without_infractions():
     from bevkit.agents import load_agent
     with pytest.raises(BevkitError, match="drop --obs no_road_lane"):
         load_agent("autopilot", obs="no_road_lane")
+
+
+def test_brake_weight_weighs_the_experts_braking_samples():
+    from torch.distributions import Beta
+    from bevkit.train.ppo import imitation_loss
+    dist = Beta(torch.tensor([[2.0, 3.0], [4.0, 2.0]]), torch.tensor([[3.0, 3.0], [2.0, 2.0]]))
+    x = torch.tensor([[0.1, 0.5], [0.9, 0.5]])          # sample 0 brakes, sample 1 accelerates
+    per_sample = torch.stack([imitation_loss(Beta(dist.concentration1[i:i + 1],
+                                                  dist.concentration0[i:i + 1]),
+                                             x[i:i + 1], 20.0) for i in range(2)])
+    assert torch.allclose(imitation_loss(dist, x, 20.0), per_sample.mean())
+    assert torch.allclose(imitation_loss(dist, x, 20.0, brake_weight=4.0),
+                          (4 * per_sample[0] + per_sample[1]) / 5)
+
+
+def test_select_best_keeps_the_policy_of_the_best_held_out_evaluation(tmp_path):
+    torch.set_num_threads(1)
+    ppo = get_ppo_config("tiny", bc_steps=64, bc_rounds=1, bc_epochs=1, total_steps=256,
+                         towns=("Town01",), eval_every=1, eval_episodes=1, eval_steps=20,
+                         select_best=True)
+    out = tmp_path / "sel"
+    train(ppo, seed=0, out=out, progress=False)
+    state = torch.load(out / "last.pt", weights_only=True)["state"]
+    evals = state["evals"]
+    assert [e["step"] for e in evals] == [0, 128, 256]   # the warm start, then each update
+    best = max(evals, key=lambda e: e["DS"])             # the first of equal DS is kept
+    assert state["best"]["step"] == best["step"] and state["best"]["DS"] == best["DS"]
+    meta = json.loads((out / "agent-best" / "agent.json").read_text())
+    assert meta["training"]["global_step"] == best["step"]
+    assert meta["last_eval"]["DS"] == best["DS"]
+
+
+def test_a_policy_that_ignores_controls_is_blind_to_them_and_reloads_so(tmp_path):
+    from bevkit.agents import load_agent, save_agent
+    torch.manual_seed(0)
+    policy = RoachPolicy(15, 48, 6, ignore_controls=True)
+    bev = torch.randint(0, 255, (1, 15, 48, 48), dtype=torch.uint8)
+    meas = torch.tensor([[0.0, 0.0, 0.6, 0.2, 0.0, 0.0]])
+    other = torch.tensor([[1.0, -0.5, 0.0, 0.2, 0.0, 0.0]])       # other controls, same speed
+    faster = torch.tensor([[0.0, 0.0, 0.6, 0.2, 5.0, 0.0]])
+    assert torch.equal(policy(bev, meas)[0], policy(bev, other)[0])
+    assert not torch.equal(policy(bev, meas)[0], policy(bev, faster)[0])
+    save_agent(tmp_path / "a", policy, {"name": "a", "obs": "privileged", "preset": "tiny"})
+    agent = load_agent(str(tmp_path / "a"), "privileged")
+    assert agent.policy.ignore_controls
+    assert not RoachPolicy.from_spec({k: v for k, v in policy.spec().items()
+                                      if k != "ignore_controls"}).ignore_controls

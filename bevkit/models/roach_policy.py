@@ -34,6 +34,8 @@ KERNELS = (5, 5, 5, 3, 3, 3)
 ROACH_STRIDES = (2, 2, 2, 2, 2, 1)
 STRIDES = {192: ROACH_STRIDES, 96: (2, 2, 2, 1, 2, 1), 48: (2, 1, 2, 1, 1, 1)}
 X_EPS = 1e-4     # Beta samples are kept inside (eps, 1 - eps) for finite log-probs
+# measurements[:3] are the previous step's throttle, steer, brake (bevkit.env.roach_env)
+N_CONTROLS = 3
 
 
 def conv_out(size: int, strides) -> int:
@@ -67,9 +69,12 @@ def beta_mode(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
 
 class RoachPolicy(nn.Module):
     def __init__(self, in_channels: int = 15, size: int = 192, n_measurements: int = 6,
-                 n_actions: int = 2, strides=None):
+                 n_actions: int = 2, strides=None, ignore_controls: bool = False):
         super().__init__()
         self.in_channels, self.size, self.n_measurements = in_channels, size, n_measurements
+        # zero the previous controls in the measurements: an imitating policy copies them
+        # ("copycat": it holds the brake at a stop forever); see bevkit.train.ppo
+        self.ignore_controls = bool(ignore_controls)
         self.strides = tuple(strides) if strides else conv_strides(size)
         layers, c = [], in_channels
         for co, k, s in zip(CHANNELS, KERNELS, self.strides):
@@ -93,16 +98,21 @@ class RoachPolicy(nn.Module):
     def spec(self) -> dict:
         return {"in_channels": self.in_channels, "size": self.size,
                 "n_measurements": self.n_measurements, "strides": list(self.strides),
-                "input_shape": [self.in_channels, self.size, self.size]}
+                "input_shape": [self.in_channels, self.size, self.size],
+                "ignore_controls": self.ignore_controls}
 
     @classmethod
     def from_spec(cls, spec: dict) -> "RoachPolicy":
         return cls(spec["in_channels"], spec["size"], spec["n_measurements"],
-                   strides=spec.get("strides"))
+                   strides=spec.get("strides"),
+                   ignore_controls=bool(spec.get("ignore_controls", False)))
 
     def features(self, bev: torch.Tensor, meas: torch.Tensor) -> torch.Tensor:
         if bev.dtype == torch.uint8:
             bev = bev.float() / 255.0
+        if self.ignore_controls:
+            meas = torch.cat([torch.zeros_like(meas[..., :N_CONTROLS]), meas[..., N_CONTROLS:]],
+                             -1)
         return self.joint(torch.cat([self.cnn(bev), self.measure(meas.float())], -1))
 
     def forward(self, bev, meas):

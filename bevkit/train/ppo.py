@@ -36,11 +36,17 @@ is an infinitely peaked Beta, and on the way one concentration is driven into so
 region (alpha or beta stuck at 1, where the mode sits at an end of the range); the KL to a
 fixed-width target has its optimum at the target and keeps both above 1. The measurement
 vector holds the previous step's controls, which in the expert's own driving predict its next
-action almost perfectly; a policy that learns to copy them never leaves a stop ("copycat"), so
-a share ``bc_control_dropout`` of the imitation samples gets random controls in the
-measurements. ``bc_coef > 0`` keeps
-that KL in the PPO loss. The warm start's environment
-steps and time count in the run's budget and are reported (``state["bc"]``).
+action almost perfectly; a policy that learns to copy them never leaves a stop ("copycat").
+``policy_ignore_controls`` (cpu) removes them from the policy's input altogether (the network
+zeroes them, in training and evaluation alike); ``bc_control_dropout`` (the older remedy, off
+in cpu) instead gives a share of the imitation samples random controls. ``bc_brake_weight``
+weighs the samples where the expert brakes. ``bc_coef > 0`` keeps that KL in the PPO loss.
+The warm start's environment steps and time count in the run's budget and are reported
+(``state["bc"]``).
+
+Model selection (``select_best``): each periodic evaluation (`evaluate_policy`: held-out
+seeds, never the suite's) that beats the best DS so far saves the policy as ``agent-best/``;
+the warm start's evaluation takes part.
 
 Output folder (``--out``): ``last.pt`` (resume state: policy, optimiser, counters, curve; torch
 ``weights_only``-loadable), ``agent/`` (the frozen-agent format of `bevkit.agents`), ``curve.csv``,
@@ -111,6 +117,11 @@ class PPOConfig:
     bc_concentration: float = 20.0    # alpha + beta of the Beta target around the expert's x
     bc_coef: float = 0.0              # weight of the expert log-likelihood during PPO
     bc_control_dropout: float = 0.5   # share of imitation samples whose previous controls are noise
+    bc_brake_weight: float = 1.0      # imitation weight of samples where the expert brakes
+    policy_ignore_controls: bool = False  # the policy does not see the previous controls
+    # model selection: keep agent-best/, the policy with the best DS on the held-out
+    # evaluation episodes (seeds 12345 + k, never the suite's), the warm start included
+    select_best: bool = False
 
 
 PRESETS = {
@@ -122,8 +133,10 @@ PRESETS = {
     # driver to improve; then short rollouts, few epochs, a gentler lr that keeps it
     "cpu": PPOConfig(preset="cpu", n_envs=4, n_steps=256, batch_size=256, n_epochs=4, lr=1e-4,
                      target_kl=0.02, total_steps=3_000_000, max_minutes=60.0, vector="sync",
-                     torch_threads=1, eval_every=40, eval_episodes=2, eval_steps=600,
-                     bc_steps=24_000, bc_rounds=3, bc_epochs=3, bc_lr=1e-3, bc_coef=1.0),
+                     torch_threads=1, eval_every=20, eval_episodes=6, eval_steps=1200,
+                     bc_steps=60_000, bc_rounds=6, bc_epochs=2, bc_lr=1e-3, bc_coef=1.0,
+                     bc_brake_weight=2.0, bc_control_dropout=0.0,
+                     policy_ignore_controls=True, select_best=True),
     "tiny": PPOConfig(preset="tiny", n_envs=2, n_steps=64, batch_size=64, n_epochs=2, lr=3e-4,
                       target_kl=0.05, total_steps=256, max_minutes=0.0, vector="sync",
                       torch_threads=1, eval_every=0, eval_episodes=1, eval_steps=50),
@@ -267,7 +280,9 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
             o, r, term, trunc, info = env.step(a[0].numpy())
             events += info.get("events", [])
             done = term or trunc
-        nominal = env.steps * env.world.dt * NOMINAL_SPEED_MPS
+        # the planned duration, as the suite does: an episode ended early by a route
+        # deviation or a block must not score a high RC on its few metres
+        nominal = steps * env.world.dt * NOMINAL_SPEED_MPS
         res.append(score_episode(events, info["route_completed_m"], nominal, info["driven_m"],
                                  info["outside_m"]))
     return {k: float(np.mean([r[k] for r in res])) for k in ("DS", "RC", "IS")}
@@ -283,12 +298,19 @@ def expert_x(infos: dict, n: int) -> torch.Tensor:
     return ((a + 1.0) / 2.0).clamp(0.01, 0.99)
 
 
-def imitation_loss(dist: Beta, x: torch.Tensor, concentration: float) -> torch.Tensor:
-    """Mean over the batch of sum over action dims of KL(Beta target || policy), the target
-    having mode ``x`` and alpha + beta = ``concentration`` (> 2)."""
+def imitation_loss(dist: Beta, x: torch.Tensor, concentration: float,
+                   brake_weight: float = 1.0) -> torch.Tensor:
+    """Weighted mean over the batch of sum over action dims of KL(Beta target || policy), the
+    target having mode ``x`` and alpha + beta = ``concentration`` (> 2). Samples where the
+    expert brakes (acceleration x < 0.5) weigh ``brake_weight``: they are a small share of the
+    driving (cruising dominates), yet a missed brake is a collision or a red-light run."""
     k = concentration - 2.0
     target = Beta(1.0 + x * k, 1.0 + (1.0 - x) * k)
-    return kl_divergence(target, dist).sum(-1).mean()
+    kl = kl_divergence(target, dist).sum(-1)
+    if brake_weight == 1.0:
+        return kl.mean()
+    w = torch.where(x[:, 0] < 0.5, brake_weight, 1.0).to(kl.dtype)
+    return (w * kl).sum() / w.sum()
 
 
 def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progress=True):
@@ -354,7 +376,7 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
                 meas[drop, 1] = torch.rand(int(drop.sum())) * 2 - 1      # steer [-1, 1]
                 meas[drop, 2] = torch.rand(int(drop.sum()))              # brake [0, 1]
                 dist, value = policy.dist(D_bev[mb], meas)
-                nll = imitation_loss(dist, D_x[mb], ppo.bc_concentration)
+                nll = imitation_loss(dist, D_x[mb], ppo.bc_concentration, ppo.bc_brake_weight)
                 v_loss = 0.5 * ((value - D_ret[mb]) ** 2).mean()
                 loss = nll + ppo.vf_coef * v_loss / ret_var
                 opt.zero_grad()
@@ -420,7 +442,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     meas_space = envs.single_observation_space["measurements"]
     C, H, W = bev_space.shape
     M = meas_space.shape[0]
-    policy = RoachPolicy(C, H, M)
+    policy = RoachPolicy(C, H, M, ignore_controls=ppo.policy_ignore_controls)
     opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
 
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
@@ -472,15 +494,28 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     o, infos = envs.reset(seed=[seed * 10_000 + state["resumes"] * 1000 + i for i in range(N)])
     t_bc = time.perf_counter()
     warm_started_now = ppo.bc_steps > 0 and not state.get("bc")
+    def evaluate_and_select(step: int, after: str | None = None) -> dict:
+        """The periodic held-out evaluation; with select_best, a new best DS is saved as
+        agent-best/ (ties keep the earlier policy)."""
+        policy.eval()
+        ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
+                             towns=ppo.towns)
+        ev["step"] = step
+        if after:
+            ev["after"] = after
+        state["evals"].append(ev)
+        best = state.get("best")
+        if ppo.select_best and (best is None or ev["DS"] > best["DS"]):
+            state["best"] = dict(ev)
+            save_agent(out / "agent-best", policy, {**meta, "training": {
+                "global_step": step, "selected_by": "held-out evaluation DS"},
+                "last_eval": ev})
+        return ev
+
     if warm_started_now:
         o, infos, state["bc"] = imitation_warmstart(policy, envs, o, infos, ppo, seed, progress)
         if ppo.eval_every:
-            policy.eval()
-            ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
-                                 towns=ppo.towns)
-            ev["step"] = 0
-            ev["after"] = "imitation warm start"
-            state["evals"].append(ev)
+            ev = evaluate_and_select(0, "imitation warm start")
             print(f"after the warm start: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
                   f"IS {ev['IS']:.3f}", flush=True)
         state["elapsed_s"] += time.perf_counter() - t_bc      # the warm start counts
@@ -589,8 +624,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                 exp_loss = exploration_loss(dist, b_acc[mb], b_steer[mb])
                 loss = pg - ppo.ent_coef * ent + ppo.vf_coef * v_loss + ppo.explore_coef * exp_loss
                 if ppo.bc_coef > 0:
-                    loss = loss + ppo.bc_coef * imitation_loss(dist, b_expert[mb],
-                                                               ppo.bc_concentration)
+                    loss = loss + ppo.bc_coef * imitation_loss(
+                        dist, b_expert[mb], ppo.bc_concentration, ppo.bc_brake_weight)
                 opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), ppo.max_grad_norm)
@@ -620,13 +655,11 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             "lr": state["lr"], "entropy": stats["ent"] / max(1, stats["epochs"]),
             "steps_per_s": sps, "env_share": env_time / max(wall, 1e-9)})
         if ppo.eval_every and state["update"] % ppo.eval_every == 0:
-            policy.eval()
-            ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
-                                 towns=ppo.towns)
-            ev["step"] = state["global_step"]
-            state["evals"].append(ev)
+            ev = evaluate_and_select(state["global_step"])
             bar.write(f"eval at {state['global_step']}: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
-                      f"IS {ev['IS']:.3f}")
+                      f"IS {ev['IS']:.3f}" + (f" (best DS {state['best']['DS']:.3f} at "
+                                              f"{state['best']['step']})" if ppo.select_best
+                                             else ""))
         if state["update"] % 5 == 0:
             save()
     bar.close()
@@ -638,7 +671,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             "steps_per_s": steps_this_run / max(wall, 1e-9),
             "env_share": env_time / max(wall, 1e-9),
             "recent_return": float(np.mean(recent)) if recent else None,
-            "last_eval": state["evals"][-1] if state["evals"] else None}
+            "last_eval": state["evals"][-1] if state["evals"] else None,
+            "best_eval": state.get("best")}
 
 
 def write_curve(out: Path, state: dict) -> None:
