@@ -53,7 +53,7 @@ def test_two_camera_model_reads_both_cameras_through_one_backbone():
     model = rl.build("tiny").eval()
     assert model.cfg.cameras == ("cam_front", "cam_right")
     assert rl.preset_config("paper").cameras == ("cam_front",)        # the thesis' input
-    assert rl.preset_config("cpu").cameras == ("cam_front",)   # until a two-camera run is better
+    assert rl.preset_config("cpu").cameras == ("cam_front", "cam_right")   # measured better
     one = rl.build("tiny", cameras=["cam_front"])
     # shared backbone: only the head grows, by one camera's features
     assert rl.n_params(model) - rl.n_params(one) == model.net.get_classifier().in_features // 2
@@ -148,19 +148,20 @@ def test_training_calibrates_on_held_out_train_episodes_and_eval_reports_both(
 # -------------------------------------------------------------------------------------------------
 # older front-only checkpoints, resume, refusals
 # -------------------------------------------------------------------------------------------------
-def test_committed_front_only_checkpoint_loads_and_evaluates(data, tmp_path, capsys):
+def test_committed_two_camera_checkpoint_loads_and_evaluates(data, tmp_path, capsys):
     ckpt = REPO / "checkpoints" / "redlight-cpu"
     model, rec = T.load(ckpt)
-    assert model.cfg.cameras == ("cam_front",) and "cameras" not in rec["model_config"]
+    assert model.cfg.cameras == ("cam_front", "cam_right")
+    threshold = rec["calibration"]["threshold"]
+    assert 0.0 < threshold < 1.0
     capsys.readouterr()
     _cli("eval", "redlight", "--ckpt", ckpt, "--data", data, "--json", "--threads", 1,
          "--frames", 6, "--examples", 0, "--out", tmp_path)
     res = json.loads(capsys.readouterr().out)
-    assert res["frames"] == 6 and res["calibrated"] is None
-    assert "No calibrated threshold" in (tmp_path / "redlight_val.md").read_text()
+    assert res["frames"] == 6 and res["calibrated"]["threshold"] == threshold
     from bevkit.env import perception as P
     per = P.Perception(["redlight"], get_config("cpu"), {"redlight": str(ckpt)})
-    assert per.rig.names == ("cam_front",) and per.rl_threshold == 0.5
+    assert per.rig.names == ("cam_front", "cam_right") and per.rl_threshold == threshold
 
 
 def test_a_front_only_run_from_before_the_cameras_field_resumes_front_only(data, tmp_path):

@@ -27,12 +27,13 @@ Presets (input H x W):
   backbone family of the cpu SimpleBEV.
 * ``tiny``: ``mobilenetv3_small_050`` at 32 x 64, the smallest.
 
-Cameras: ``paper`` and ``cpu`` read ``cam_front`` (the thesis' input); ``tiny`` reads
+Cameras: ``paper`` reads ``cam_front`` (the thesis' input); ``cpu`` and ``tiny`` read
 ``cam_front`` and ``cam_right``, which ``--cameras cam_front,cam_right`` selects at any preset: a
 near-side light stands beside the stop line, so when the ego is in the stop zone its light is
 at about -90 degrees, outside the front camera's 100-degree view and inside the right camera's
-(yaw -60 deg; ``docs/perception.md``). The cpu preset stays front-only until a full two-camera
-run has been measured (the first one, on a shared machine, collapsed).
+(yaw -60 deg; ``docs/perception.md``). The cpu preset reads both since session 4, when a full
+two-camera run at peak lr 3e-4 beat the front camera on both light styles (the first one, at
+1e-3 on a shared machine, had collapsed to a constant).
 
 Nothing is downloaded: ``pretrained`` is ``None`` (random init) or a local weights file that timm
 loads from disk (its 1000-class classifier is dropped because ``num_classes=1``).
@@ -130,10 +131,11 @@ FRONT_RIGHT = ("cam_front", "cam_right")
 
 def _cpu(**kw) -> RedLightConfig:
     h, w = _camera("cpu")         # 80 x 160
-    # front only, as measured (F1 0.680); the first cpu run with FRONT_RIGHT collapsed to a
-    # constant output in 635 shared-machine steps (reports/cpu/redlight/README.md), so the
-    # two-camera input stays an option (--cameras) until a full run shows it is better
-    return RedLightConfig(backbone="resnet18", image_height=h, image_width=w, **kw)
+    # front + right, as measured on the whole val split (reports/cpu/redlight/README.md): F1
+    # 0.823 (near-side 0.805, far-side 0.891) against 0.680 for the front camera alone, whose
+    # view misses the near-side light beside the stop line
+    return RedLightConfig(**{"backbone": "resnet18", "image_height": h, "image_width": w,
+                             "cameras": FRONT_RIGHT, **kw})
 
 
 def _tiny(**kw) -> RedLightConfig:

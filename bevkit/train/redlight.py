@@ -1,7 +1,7 @@
 """`bevkit train redlight`: the red-light classifier on a bevkit dataset (SPEC 11, thesis 4.3).
 
 Input: the dataset cameras named by the model config's ``cameras`` (``paper``: ``cam_front``,
-the thesis' input, and ``cpu``; ``tiny``: ``cam_front`` and ``cam_right``; ``bevkit train redlight
+the thesis' input; ``cpu`` and ``tiny``: ``cam_front`` and ``cam_right``; ``bevkit train redlight
 --cameras ...`` overrides), area-resampled by the reader to the model's input size
 (``image_width x image_height`` of the preset's `RedLightConfig`: 320x160 in ``paper``, 160x80 in
 ``cpu``, 64x32 in ``tiny``). A resumed run keeps the cameras (and the calibration episodes) its
@@ -75,7 +75,8 @@ PRESETS = {
     # ~0.9 ms a frame). The reported run did its 2000 steps (32k samples, ~1 epoch) in 26.8 min
     # (19.9 samples/s, two to three other jobs); a 1600-step run with three other jobs took
     # 36.7 min. With more load the 44-minute guard stops it before the OneCycle ends.
-    "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adamw", lr=1e-3,
+    # peak lr 3e-4: at 1e-3 the first two-camera run collapsed to a constant output
+    "cpu": TrainConfig(preset="cpu", batch_size=16, optimizer="adamw", lr=3e-4,
                        schedule="onecycle", weight_decay=1e-2, max_steps=2000, max_minutes=44,
                        val_every=300, val_frames=600, threads=1),
     "tiny": TrainConfig(preset="tiny", batch_size=4, optimizer="adamw", lr=2e-3,
