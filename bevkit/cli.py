@@ -225,22 +225,22 @@ def cmd_train_supervised(args) -> int:
     return 0
 
 
-def _cameras(text):
+def _name_list(text, option: str, what: str, example: str):
+    """``"a, b"`` -> ["a", "b"] for a comma-separated option (None stays None)."""
     if text is None:
         return None
-    cams = [c.strip() for c in text.split(",") if c.strip()]
-    if not cams:
-        raise BevkitError(f"--cameras '{text}' names no camera; give e.g. cam_front,cam_right")
-    return cams
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise BevkitError(f"{option} '{text}' names no {what}; give e.g. {example}")
+    return names
+
+
+def _cameras(text):
+    return _name_list(text, "--cameras", "camera", "cam_front,cam_right")
 
 
 def _classes(text):
-    if text is None:
-        return None
-    classes = [c.strip() for c in text.split(",") if c.strip()]
-    if not classes:
-        raise BevkitError(f"--classes '{text}' names no BEV layer; give e.g. road,lane")
-    return classes
+    return _name_list(text, "--classes", "BEV layer", "road,lane")
 
 
 def cmd_eval_supervised(args) -> int:
