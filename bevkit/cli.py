@@ -301,7 +301,7 @@ def cmd_eval_drive(args) -> int:
     result = drive_command(args.agent, args.suite, obs=args.obs, workers=args.workers,
                            video=args.video, video_episodes=args.video_episodes,
                            limit=args.limit, models=args.models, backend=args.backend,
-                           address=args.address)
+                           address=args.address, cache=args.cache)
     print(json.dumps(result, indent=2) if args.json else result["table"])
     return 0
 
@@ -428,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", metavar="KIND=PATH,...",
                    help="perception checkpoints of pred_* pipelines, e.g. simplebev=PATH,"
                         "route=PATH,redlight=PATH (default: checkpoints/*-cpu; env BEVKIT_MODELS)")
+    p.add_argument("--cache", metavar="DIR", help="keep each finished episode here and reuse "
+                   "them when the same evaluation runs again (resume after an interruption)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval_drive)
 

@@ -113,6 +113,7 @@ def plan(c: StudyConfig) -> list[Step]:
     def drive(exp, agent, obs, name, env_models):
         return Step(f"drive-{exp}-{name}", ["eval", "drive", "--agent", agent, "--suite",
                                             c.suite, "--obs", obs, "--workers", str(c.workers),
+                                            "--cache", f"{runs}/drive-episodes/{exp}/{name}",
                                             "--json"],
                     stdout=f"{out}/drive/{exp}/{name}.json", env={"BEVKIT_MODELS": env_models})
 

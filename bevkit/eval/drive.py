@@ -29,12 +29,20 @@ worker process loads its own copy. The result records ``models`` (path and best.
 each) and ``perception_ms``: mean milliseconds per step of ``render`` (cameras + JPEG round
 trip), ``simplebev``, ``route``, ``redlight`` and their ``total``, over all steps of the suite
 (per episode in ``episodes[i].perception_ms``).
+
+Resume: with ``--cache DIR`` each finished episode's result is written to
+``DIR/episode-NN.json`` as soon as it ends, stamped with a fingerprint of the evaluation (suite
+hash, agent weights and metadata, pipeline, perception checkpoints, bevkit version). Running the
+same evaluation again reuses the episodes whose fingerprint matches and runs only the others, so
+an interrupted suite continues where it stopped; a cache written by a different evaluation is
+refused rather than mixed in. Episodes are seeded, so a resumed suite scores as one run does.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -165,10 +173,55 @@ def _worker(args):
     return run_episode(*args)
 
 
+def evaluation_fingerprint(agent, suite: str, obs: str, used: dict) -> str:
+    """What makes two evaluations' episode results interchangeable (for ``--cache``)."""
+    from bevkit import __version__
+    h = hashlib.sha256()
+    for f in sorted(Path(agent.folder).glob("*")) if Path(agent.folder).is_dir() else []:
+        if f.suffix in (".safetensors", ".json") and not f.name.startswith("eval-"):
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    key = {"suite": suite, "suite_hash": suite_hash(suite), "agent": agent.name,
+           "agent_files": h.hexdigest(), "obs": obs, "models": used, "bevkit": __version__}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class EpisodeCache:
+    """Finished episode results of one evaluation, one JSON file each (see the module doc)."""
+
+    def __init__(self, folder, fingerprint: str):
+        self.folder, self.fingerprint = Path(folder), fingerprint
+        self.folder.mkdir(parents=True, exist_ok=True)
+        stamp = self.folder / "fingerprint.txt"
+        if stamp.exists() and stamp.read_text().strip() != fingerprint:
+            raise BevkitError(
+                f"--cache {folder} holds episodes of a different evaluation (another agent, "
+                f"suite, pipeline, perception checkpoint or bevkit version); give another "
+                f"folder, or delete this one to start over")
+        stamp.write_text(fingerprint + "\n")
+
+    def _path(self, index: int) -> Path:
+        return self.folder / f"episode-{index:02d}.json"
+
+    def get(self, index: int) -> dict | None:
+        p = self._path(index)
+        if not p.exists():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except json.JSONDecodeError:         # cut off mid-write before the atomic rename
+            return None
+
+    def put(self, index: int, result: dict) -> None:
+        tmp = self._path(index).with_suffix(".json.part")
+        tmp.write_text(json.dumps(result))
+        tmp.replace(self._path(index))
+
+
 def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 1,
              video: str | None = None, video_episodes="0", limit: int | None = None,
              progress: bool = True, models=None, backend: str = "process",
-             address: str | None = None) -> dict:
+             address: str | None = None, cache: str | None = None) -> dict:
     from bevkit.agents import load_agent
     from bevkit.distributed import check_backend
     check_backend(backend, address)
@@ -206,16 +259,31 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     jobs = [(ref, e, obs, str(Path(video) / f"{suite}-{e['index']:02d}-{e['town']}.mp4")
              if video and e["index"] in chosen else None, models) for e in episodes]
     t0 = time.perf_counter()
+    store = EpisodeCache(cache, evaluation_fingerprint(agent, suite, obs, used)) if cache else None
+    results: list = [store.get(j[1]["index"]) if store and j[3] is None else None for j in jobs]
+    todo = [k for k, r in enumerate(results) if r is None]
+    if store and len(todo) < len(jobs):
+        print(f"eval {suite}: {len(jobs) - len(todo)} episode(s) from --cache {cache}, "
+              f"{len(todo)} to run", file=sys.stderr)
+
+    def finished(k: int, res: dict) -> None:
+        results[k] = res
+        if store is not None:
+            store.put(jobs[k][1]["index"], res)
+
     from tqdm import tqdm
-    if backend == "ray":
-        results = _run_on_ray(jobs, workers, address, f"eval {suite}", progress)
-    elif workers == 1:
-        results = [run_episode(*j) for j in tqdm(jobs, desc=f"eval {suite}", disable=not progress)]
+    desc, pending = f"eval {suite}", [jobs[k] for k in todo]
+    if pending and backend == "ray":
+        _run_on_ray(pending, workers, address, desc, progress, lambda i, r: finished(todo[i], r))
+    elif workers == 1 or len(pending) <= 1:
+        for k in tqdm(todo, desc=desc, disable=not progress):
+            finished(k, run_episode(*jobs[k]))
     else:
         import multiprocessing as mp
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-            results = list(tqdm(pool.imap(_worker, jobs), total=len(jobs),
-                                desc=f"eval {suite}", disable=not progress))
+        with mp.get_context("spawn").Pool(min(workers, len(pending))) as pool:
+            for k, res in zip(todo, tqdm(pool.imap(_worker, pending), total=len(pending),
+                                         desc=desc, disable=not progress)):
+                finished(k, res)
     summary = summarise(results)
     summary["policy_ms_per_step"] = float(np.mean([r["policy_ms_per_step"] for r in results]))
     out = {"suite": suite, "suite_version": SUITE_VERSION, "suite_hash": suite_hash(suite),
@@ -230,8 +298,9 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     return out
 
 
-def _run_on_ray(jobs, workers, address, desc, progress) -> list[dict]:
-    """`run_episode` as Ray tasks (re-run when a worker dies); results in suite order."""
+def _run_on_ray(jobs, workers, address, desc, progress, on_result=None) -> list[dict]:
+    """`run_episode` as Ray tasks (re-run when a worker dies); results in suite order, each
+    also passed to ``on_result(job index, result)`` as it arrives."""
     from tqdm import tqdm
 
     from bevkit.distributed import cancel, ray_cluster, remote, result
@@ -247,6 +316,8 @@ def _run_on_ray(jobs, workers, address, desc, progress) -> list[dict]:
                     for ref in done:
                         k = index[ref]
                         results[k] = result(ray, ref, f"episode {jobs[k][1]['index']}")
+                        if on_result is not None:
+                            on_result(k, results[k])
                         bar.update(1)
             except BaseException:
                 cancel(ray, running)
@@ -300,7 +371,8 @@ def perception_mean(results: list[dict]) -> dict:
 
 def drive_command(agent: str, suite: str, obs: str | None = None, workers: int = 1,
                   video: str | None = None, video_episodes="0", limit: int | None = None,
-                  models=None, backend: str = "process", address: str | None = None) -> dict:
+                  models=None, backend: str = "process", address: str | None = None,
+                  cache: str | None = None) -> dict:
     """What `bevkit eval drive` runs."""
     return evaluate(agent, suite, obs, workers, video, video_episodes, limit, models=models,
-                    backend=backend, address=address)
+                    backend=backend, address=address, cache=cache)
