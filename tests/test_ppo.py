@@ -273,7 +273,8 @@ def test_train_with_warm_start_keeps_the_imitation_agent_and_resumes_without_red
                          towns=("Town01",))
     out = tmp_path / "ws"
     train(ppo, seed=0, out=out, progress=False)
-    assert (out / "agent-warmstart" / "agent.json").is_file()
+    warm = json.loads((out / "agent-warmstart" / "agent.json").read_text())
+    assert warm["name"] == json.loads((out / "train.json").read_text())["name"] + "-warmstart"
     state = torch.load(out / "last.pt", weights_only=True)["state"]
     assert state["bc"]["env_steps"] == 128 and state["global_step"] == 128
     ppo.total_steps = 256

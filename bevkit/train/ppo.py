@@ -520,8 +520,10 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                   f"IS {ev['IS']:.3f}", flush=True)
         state["elapsed_s"] += time.perf_counter() - t_bc      # the warm start counts
         # the imitation-only policy, kept to compare with what PPO makes of it
-        save_agent(out / "agent-warmstart", policy, {**meta, "training": {
-            "global_step": 0, "bc": state["bc"], "elapsed_s": state["elapsed_s"]},
+        # named apart, so tables that show it beside the PPO agent tell the two apart
+        save_agent(out / "agent-warmstart", policy, {
+            **meta, "name": f"{name}-warmstart", "training": {
+                "global_step": 0, "bc": state["bc"], "elapsed_s": state["elapsed_s"]},
             "last_eval": state["evals"][-1] if state["evals"] else None})
     ep_ret = np.zeros(N)
     ep_len = np.zeros(N, np.int64)
