@@ -12,7 +12,8 @@ Experiments (SPEC 14), by the folder their results go to under ``OUT/drive/``:
 ``privileged`` (frozen privileged agents), ``pred_road_lane`` (the same agents with SimpleBEV's
 roads and lanes, no fine-tuning), ``no_road_lane``, ``target_heatmap``, ``pred_route`` (one agent,
 twice the PPO budget), ``gt_tl_binary``, ``pred_tl_binary`` and ``tl_flag_measurement`` (agents
-trained with that pipeline).
+trained with that pipeline), and ``pred_tl_binary_frozen`` (the ``gt_tl_binary`` agents driven
+with the classifier's channel, no fine-tuning; not a thesis row).
 
 Perception models used in the loop are this study's runs (``RUNS/simplebev-2c``, ``RUNS/route``,
 ``RUNS/redlight``), passed as ``BEVKIT_MODELS``; with ``frozen_agents`` (the quickstart) the
@@ -135,6 +136,9 @@ def plan(c: StudyConfig) -> list[Step]:
             name = f"{exp.replace('_', '-')}-{P}-s{s}"
             steps.append(ppo(name, exp, s, 2.0 if exp == "pred_route" else 1.0))
             steps.append(drive(exp, f"{runs}/{name}/agent", exp, name, models))
+            if exp == "gt_tl_binary":   # the same agent with the classifier's channel, frozen
+                steps.append(drive("pred_tl_binary_frozen", f"{runs}/{name}/agent",
+                                   "pred_tl_binary", name, models))
     steps.append(Step("report", ["report", "--preset", P, "--out", out]))
     return steps
 

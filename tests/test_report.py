@@ -33,6 +33,8 @@ def results(tmp_path):
                                       ("roach-cpu-s1", 0.6, 0.8, 0.75)]),
                       ("pred_road_lane", [("roach-cpu-s0", 0.75, 0.85, 0.8)]),
                       ("tl_flag_measurement", [("tlflag-cpu-s0", 0.02, 0.1, 0.9)]),
+                      ("gt_tl_binary", [("gt-tl-binary-cpu-s1", 0.65, 0.8, 0.8)]),
+                      ("pred_tl_binary_frozen", [("gt-tl-binary-cpu-s1", 0.55, 0.7, 0.8)]),
                       ("reference", [("autopilot", 0.95, 0.95, 1.0)])):
         d = root / "drive" / exp
         d.mkdir(parents=True)
@@ -49,20 +51,31 @@ def test_report_tables_exactly(results, capsys):
     assert "| pedestrian | 0.013 | 0.100 | 0.45 | 0.110 |" in text               # Table 4.1
     # Table 4.3: mean +- sample std over two agents; one agent has no std; missing rows say so
     assert ("| privileged expert | 0.778 +- 0.192 | 0.927 +- 0.159 | 0.785 +- 0.089 | "
-            "0.700 +- 0.141 | 0.850 +- 0.071 | 0.800 +- 0.071 | roach-cpu-s0, roach-cpu-s1 |"
+            "0.700 +- 0.141 | 0.850 +- 0.071 | 0.800 +- 0.071 | - | roach-cpu-s0, roach-cpu-s1 |"
             ) in text
     assert ("| predicted roads and lanes (no fine-tuning) | 0.729 +- 0.196 | 0.844 +- 0.228 | "
-            "0.813 +- 0.011 | 0.750 | 0.850 | 0.800 | roach-cpu-s0 |") in text
+            "0.813 +- 0.011 | 0.750 | 0.850 | 0.800 | 0.800 | roach-cpu-s0 |") in text
     assert ("| target heatmap instead of the route | 0.018 +- 0.012 | 0.027 +- 0.011 | "
-            "0.858 +- 0.041 | not run | not run | not run | - |") in text
+            "0.858 +- 0.041 | not run | not run | not run | - | - |") in text
     assert ("| binary light flag in the measurement vector | < 0.05 | - | - | 0.020 | 0.100 | "
-            "0.900 | tlflag-cpu-s0 |") in text
-    # findings name each conclusion's outcome
+            "0.900 | 0.800 | tlflag-cpu-s0 |") in text
+    # findings name each conclusion's outcome, against the privileged agents of the same seeds
+    # (roach-cpu-s0 alone: 0.75 - 0.80, not 0.75 - 0.70 over both seeds)
     assert "Predicted roads and lanes cost little without fine-tuning (thesis -0.049 DS): " \
-           "reproduced (bevkit +0.050)." in text
+           "reproduced (bevkit -0.050 against the same seeds' privileged agents)." in text
     assert "The light flag in the measurement vector fails (thesis DS < 0.05): reproduced " \
            "(bevkit 0.020)." in text
     assert "A target heatmap cannot replace the route (thesis DS 0.018): not run." in text
+    # Table 4.6: a seed-1 agent is paired with roach-cpu-s1 (0.6); the frozen swap has its row
+    assert ("| ground-truth binary light channel | 0.747 +- 0.073 | 0.908 +- 0.034 | "
+            "0.791 +- 0.069 | 0.650 | 0.800 | 0.800 | 0.600 | gt-tl-binary-cpu-s1 |") in text
+    assert ("| ground-truth-channel agents with the predicted channel (no fine-tuning; not in "
+            "the thesis) | - | - | - | 0.550 | 0.700 | 0.800 | 0.600 | gt-tl-binary-cpu-s1 |"
+            ) in text
+    assert "One binary light channel is enough (thesis 0.747): reproduced (bevkit 0.650 vs " \
+           "privileged 0.600, same seeds)." in text
+    assert "classifier's channel, no fine-tuning: DS 0.550 against 0.650 with the " \
+           "ground-truth channel (-0.100)." in text
     # the autopilot is a reference row of its own, not part of any thesis table
     assert "| reference driver | autopilot | endless-cpu | 0 | 0.950 | 0.950 | 1.000 |" in text
     assert text.count("autopilot") == 1

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 from bevkit import BevkitError
@@ -46,6 +47,10 @@ EXPERIMENTS = {
                      ((0.747, 0.073), (0.908, 0.034), (0.791, 0.069)), ("4.6",)),
     "pred_tl_binary": ("predicted binary light channel",
                        ((0.659, 0.141), (0.779, 0.093), (0.892, 0.071)), ("4.6",)),
+    # not a thesis row: the ground-truth-channel agents of gt_tl_binary driven with the
+    # classifier's channel, no fine-tuning (Table 4.3's protocol applied to the light)
+    "pred_tl_binary_frozen": ("ground-truth-channel agents with the predicted channel (no "
+                              "fine-tuning; not in the thesis)", (None, None, None), ("4.6",)),
     "tl_flag_measurement": ("binary light flag in the measurement vector",
                             ((0.05, None), None, None), ("4.6",)),
 }
@@ -123,20 +128,36 @@ def iou_table(res: dict | None, thesis: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def agent_seed(result: dict) -> int | None:
+    """The training seed of a result's agent, from its name (``...-sN``)."""
+    m = re.search(r"-s(\d+)$", str(result.get("agent", "")))
+    return int(m.group(1)) if m else None
+
+
+def privileged_same_seeds(drive: dict, exp: str) -> float | None:
+    """Mean DS of the privileged agents with the seeds that experiment ``exp`` has: the paired
+    baseline (seeds differ by about 0.1 DS, more than some effects measured against them)."""
+    seeds = {agent_seed(r) for r in drive.get(exp, [])}
+    rows = [r for r in drive.get("privileged", []) if agent_seed(r) in seeds - {None}]
+    return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
+
+
 def drive_table(table: str, drive: dict) -> str:
     lines = [f"### {TABLE_TITLES[table]}", "",
-             "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | agents (seeds, episodes) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | privileged DS, same "
+             "seeds | agents (seeds, episodes) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for exp, (label, thesis, tables) in EXPERIMENTS.items():
         if table not in tables:
             continue
         th = list(thesis) + [None] * (3 - len(thesis))
         rows = drive.get(exp, [])
         cells = [fmt(*mean_std([r["mean"][k] for r in rows])) for k in ("DS", "RC", "IS")]
+        same = "-" if exp == "privileged" or not rows else fmt(privileged_same_seeds(drive, exp))
         names = ", ".join(f"{r.get('agent', '?')} ({len(r.get('episodes', []))} ep)"
                           if "episodes" in r else r.get("agent", "?") for r in rows) or "-"
         lines.append(f"| {label} | {_thesis(th[0])} | {_thesis(th[1])} | {_thesis(th[2])} | "
-                     + " | ".join(cells) + f" | {names} |")
+                     + " | ".join(cells) + f" | {same} | {names} |")
     return "\n".join(lines) + "\n"
 
 
@@ -145,6 +166,11 @@ def findings(iou4, iou2, drive) -> list[str]:
     def ds(exp):
         rows = drive.get(exp, [])
         return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
+
+    def paired(exp):
+        """(experiment DS, privileged DS over the same seeds, or over all when none match)."""
+        d, same = ds(exp), privileged_same_seeds(drive, exp)
+        return d, (same if same is not None else ds("privileged"))
 
     out = []
     if iou2:
@@ -160,36 +186,44 @@ def findings(iou4, iou2, drive) -> list[str]:
         out.append(f"Pedestrians are the hardest class (thesis 0.013): bevkit {ped:.3f}, "
                    f"{'reproduced' if ped == min((r['iou'] or 0) for r in iou4['classes'].values()) else 'not reproduced'}"  # noqa: E501
                    " (lowest of the four classes).")
-    p, r, n = ds("privileged"), ds("pred_road_lane"), ds("no_road_lane")
-    if p is not None and r is not None:
+    r, pr = paired("pred_road_lane")
+    if pr is not None and r is not None:
         out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
-                   f"DS): {'reproduced' if p - r <= 0.1 else 'not reproduced'} (bevkit "
-                   f"{r - p:+.3f}).")
+                   f"DS): {'reproduced' if pr - r <= 0.1 else 'not reproduced'} (bevkit "
+                   f"{r - pr:+.3f} against the same seeds' privileged agents).")
     else:
         out.append("Predicted roads and lanes cost little without fine-tuning: not run.")
-    if p is not None and n is not None:
+    n, pn = paired("no_road_lane")
+    if pn is not None and n is not None:
         out.append(f"Road and lane channels are not needed (thesis 0.868 without vs 0.778 "
-                   f"with): {'reproduced' if n >= p - 0.05 else 'not reproduced'} (bevkit "
-                   f"{n:.3f} vs {p:.3f}).")
+                   f"with): {'reproduced' if n >= pn - 0.05 else 'not reproduced'} (bevkit "
+                   f"{n:.3f} vs {pn:.3f}, same seeds).")
     else:
         out.append("Road and lane channels are not needed: not run.")
     for exp, claim, good in (
             ("target_heatmap", "A target heatmap cannot replace the route (thesis DS 0.018)",
-             lambda d: d < 0.2),
+             lambda d, p: d < 0.2),
             ("pred_route", "A predicted route drives worse than the privileged one (thesis "
-             "0.484)", lambda d: p is not None and d < p - 0.1),
+             "0.484)", lambda d, p: p is not None and d < p - 0.1),
             ("gt_tl_binary", "One binary light channel is enough (thesis 0.747)",
-             lambda d: p is not None and d >= p - 0.1),
+             lambda d, p: p is not None and d >= p - 0.1),
             ("pred_tl_binary", "The predicted binary light channel costs some DS (thesis 0.659)",
-             lambda d: p is not None and d < p),
+             lambda d, p: p is not None and d < p),
             ("tl_flag_measurement", "The light flag in the measurement vector fails (thesis "
-             "DS < 0.05)", lambda d: d < 0.1)):
-        d = ds(exp)
+             "DS < 0.05)", lambda d, p: d < 0.1)):
+        d, p = paired(exp)
         if d is None:
             out.append(f"{claim}: not run.")
         else:
-            out.append(f"{claim}: {'reproduced' if good(d) else 'not reproduced'} (bevkit "
-                       f"{d:.3f}).")
+            vs = "" if p is None or exp in ("target_heatmap", "tl_flag_measurement") else \
+                f" vs privileged {p:.3f}, same seeds"
+            out.append(f"{claim}: {'reproduced' if good(d, p) else 'not reproduced'} (bevkit "
+                       f"{d:.3f}{vs}).")
+    f, pf = ds("pred_tl_binary_frozen"), ds("gt_tl_binary")
+    if f is not None and pf is not None:
+        out.append(f"Not in the thesis: the ground-truth-channel agents driven with the "
+                   f"classifier's channel, no fine-tuning: DS {f:.3f} against {pf:.3f} with the "
+                   f"ground-truth channel ({f - pf:+.3f}).")
     return out
 
 
