@@ -201,3 +201,28 @@ def test_no_npc_collisions_in_five_minutes(name):
         w.step(f(w))
     assert w.traffic.collisions == 0, f"{name}: {w.traffic.collisions} NPC-NPC collisions"
     assert (w.traffic.speed > 0.5).mean() > 0.3   # traffic flows, not gridlocked
+
+
+def test_npc_passes_a_walker_beside_its_body_but_stops_for_one_ahead_or_the_ego_beside():
+    """A walker beside an NPC's body is not in its path (stopping for it deadlocked: the walker
+    waits for the vehicle in front of it); one just ahead of the bumper, or the ego cutting in
+    beside it, still stops it."""
+    from bevkit.sim.traffic import WALKER_REAR_M, Obstacles
+    w = World("Town06", tiny(vehicles=1, pedestrians=0), seed=1)
+    tr, T = w.traffic, w.town.lanes
+    lane = int(np.flatnonzero((T.length > 80) & ~w.town.is_connector)[0])
+
+    def accel(obstacle_s=None, walker=True):
+        tr.lane[0], tr.s[0], tr.speed[0], tr.lat[0] = lane, 30.0, 5.0, 0.0
+        tr.next[0] = tr._choose_next(lane)
+        tr.update_pose()
+        tr.step(0.1, w.light_state, Obstacles.empty() if obstacle_s is None else Obstacles(
+            np.array([lane]), np.array([obstacle_s]), np.array([0.0]), np.array([walker])))
+        return float(tr.accel[0])
+
+    front = 30.0 + tr.length[0] / 2
+    free = accel()                                               # nothing on the road
+    assert free > 0.5
+    assert accel(30.0 - WALKER_REAR_M, True) == pytest.approx(free)   # beside the body
+    assert accel(front + 2.0 - WALKER_REAR_M, True) < -3.0             # just ahead: brakes
+    assert accel(30.0, False) < -3.0                                  # the ego beside: brakes

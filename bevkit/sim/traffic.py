@@ -32,6 +32,7 @@ TURN_SPEED = 5.0         # speed cap on turning connectors [m/s]
 RING_HOLD_M = 35.0       # a circulating vehicle holds this much ring ahead of it
 GRANT_RANGE = 14.0       # a vehicle asks for its junction grant this close to the stop line
 KEY = 1.0e5              # sort key stride per lane
+WALKER_REAR_M = 1.0      # a walker on a lane is an obstacle from this far before its path
 KINDS = (  # name, share, length range, width range, height
     ("car", 0.70, (4.0, 4.9), (1.75, 2.0), 1.5),
     ("van", 0.15, (5.0, 5.6), (2.0, 2.1), 2.2),
@@ -54,15 +55,20 @@ def idm_acceleration(v, v0, gap, dv, min_gap=MIN_GAP):
 
 @dataclass
 class Obstacles:
-    """Things on lanes that NPCs must not run into: (lane, s of its rear, speed)."""
+    """Things on lanes that NPCs must not run into: (lane, s of its rear, speed), and which of
+    them are walkers (the rest is the ego)."""
 
     lane: np.ndarray
     s: np.ndarray
     speed: np.ndarray
+    walker: np.ndarray | None = None
 
     @staticmethod
     def empty():
         return Obstacles(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+
+    def walkers(self) -> np.ndarray:
+        return np.zeros(len(self.lane), bool) if self.walker is None else self.walker
 
 
 class Traffic:
@@ -166,19 +172,30 @@ class Traffic:
         b_lane = np.concatenate([self.lane, extra.lane])
         b_s = np.concatenate([self.s - L / 2, extra.s])
         b_v = np.concatenate([self.speed, extra.speed])
+        walker = np.concatenate([np.zeros(n, bool), extra.walkers()])
         keys = b_lane * KEY + b_s + 50.0
         order = np.argsort(keys, kind="stable")
         keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
+        walker = walker[order]
         front = self.s + L / 2
         gap = np.full(n, 1e3)
         dv = np.zeros(n)
-        i, ok = self._first_blocker(keys, self.lane, self.s - L / 2 + 1e-6)
-        g = b_s[i] - front
-        use = ok & (g < gap) & (g > -L)
-        gap = np.where(use, g, gap)
-        dv = np.where(use, self.speed - b_v[i], dv)
+        # on its own lane: vehicles and the ego from its own rear on (one cutting in beside it
+        # counts), walkers only from 0.5 m behind its front bumper: a walker beside the body is
+        # not in its path, and stopping for one deadlocks, since the walker waits for the vehicle
+        # in front of it (Town03 seed 3001 of endless-cpu: a truck and a walker, for minutes)
+        for among, s_from, reach in ((~walker, self.s - L / 2 + 1e-6, -L),
+                                     (walker, front - 0.5 - WALKER_REAR_M, -np.inf)):
+            if not among.any():
+                continue
+            k_, s_, v_ = keys[among], b_s[among], b_v[among]
+            i, ok = self._first_blocker(k_, self.lane, s_from)
+            g = s_[i] - front
+            use = ok & (g < gap) & (g > reach)
+            gap = np.where(use, g, gap)
+            dv = np.where(use, self.speed - v_[i], dv)
         # queued: someone (a vehicle, the ego, a pedestrian) is between it and its stop line
-        queued = use & (g < T.length[self.lane] - front)
+        queued = gap < T.length[self.lane] - front
         # mid lane change, the lane being left still has the vehicle's tail in it
         changing = np.abs(self.lat) > 0.3
         if changing.any():

@@ -20,7 +20,7 @@ from bevkit.sim.pedestrians import Pedestrians
 from bevkit.sim.routes import extend_random, make_route
 from bevkit.sim.sensors import Sensors, targets_in_ego
 from bevkit.sim.state import Snapshot
-from bevkit.sim.traffic import Obstacles, Traffic
+from bevkit.sim.traffic import WALKER_REAR_M, Obstacles, Traffic
 from bevkit.render.weather import preset, sample_weather
 from bevkit.sim.town import GREEN
 
@@ -162,12 +162,14 @@ class World:
             lanes = list(ln[along])
             ss = list(s[along] - self.ego.LENGTH / 2)
             vs = [self.ego.speed] * len(lanes)
+        n_ego = len(lanes)
         ln, s = self.peds.road_obstacles()
         lanes += list(ln)
-        ss += list(s - 1.0)
+        ss += list(s - WALKER_REAR_M)
         vs += [0.0] * len(ln)
+        walker = np.arange(len(lanes)) >= n_ego
         return Obstacles(np.asarray(lanes, np.int64), np.asarray(ss, float),
-                         np.asarray(vs, float))
+                         np.asarray(vs, float), walker)
 
     def _advance_route(self):
         r = self.route
