@@ -92,7 +92,7 @@ def test_drive_harness_in_parallel_workers(tmp_path):
     assert [e["DS"] for e in one["episodes"]] == [e["DS"] for e in two["episodes"]]
 
 
-def test_drive_cache_resumes_an_interrupted_suite_and_refuses_another_evaluation(tmp_path):
+def test_drive_cache_resumes_an_interrupted_suite_and_keeps_evaluations_apart(tmp_path):
     import json
 
     import torch
@@ -108,10 +108,11 @@ def test_drive_cache_resumes_an_interrupted_suite_and_refuses_another_evaluation
     # an interrupted run: only episode 0 finished, and episode 1's file was cut off mid-write
     first = evaluate(str(tmp_path / "a"), "endless-tiny", limit=1, progress=False,
                      cache=str(cache))
-    (cache / "episode-01.json").write_text('{"DS": 0.')
-    stamp = (cache / "episode-00.json").stat().st_mtime_ns
+    (folder,) = cache.iterdir()                       # one evaluation, one fingerprint folder
+    (folder / "episode-01.json").write_text('{"DS": 0.')
+    stamp = (folder / "episode-00.json").stat().st_mtime_ns
     resumed = evaluate(str(tmp_path / "a"), "endless-tiny", progress=False, cache=str(cache))
-    assert (cache / "episode-00.json").stat().st_mtime_ns == stamp      # reused, not re-run
+    assert (folder / "episode-00.json").stat().st_mtime_ns == stamp     # reused, not re-run
     assert resumed["episodes"][0] == first["episodes"][0]
     timing = ("wall_s", "policy_ms_per_step")
 
@@ -119,12 +120,14 @@ def test_drive_cache_resumes_an_interrupted_suite_and_refuses_another_evaluation
         return {k: v for k, v in d.items() if k not in timing}
     assert [scores(e) for e in resumed["episodes"]] == [scores(e) for e in whole["episodes"]]
     assert scores(resumed["mean"]) == scores(whole["mean"])
-    assert json.loads((cache / "episode-01.json").read_text())["DS"] == whole["episodes"][1]["DS"]
-    # another agent's evaluation must not mix into this cache, and leaves it as it was
+    assert json.loads((folder / "episode-01.json").read_text())["DS"] == whole["episodes"][1]["DS"]
+    # another agent's evaluation gets a folder of its own and leaves this one as it was
     torch.manual_seed(1)
     save_agent(tmp_path / "b", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
                                                          "preset": "tiny", "seed": 1})
-    before = sorted(p.name for p in cache.iterdir())
-    with pytest.raises(BevkitError, match="holds episodes of a different evaluation"):
-        evaluate(str(tmp_path / "b"), "endless-tiny", progress=False, cache=str(cache))
-    assert sorted(p.name for p in cache.iterdir()) == before
+    before = {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
+    other = evaluate(str(tmp_path / "b"), "endless-tiny", limit=1, progress=False,
+                     cache=str(cache))
+    assert len(list(cache.iterdir())) == 2
+    assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == before
+    assert other["agent_folder"] != resumed["agent_folder"]

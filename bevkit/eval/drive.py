@@ -31,11 +31,12 @@ trip), ``simplebev``, ``route``, ``redlight`` and their ``total``, over all step
 (per episode in ``episodes[i].perception_ms``).
 
 Resume: with ``--cache DIR`` each finished episode's result is written to
-``DIR/episode-NN.json`` as soon as it ends, stamped with a fingerprint of the evaluation (suite
-hash, agent weights and metadata, pipeline, perception checkpoints, bevkit version). Running the
-same evaluation again reuses the episodes whose fingerprint matches and runs only the others, so
-an interrupted suite continues where it stopped; a cache written by a different evaluation is
-refused rather than mixed in. Episodes are seeded, so a resumed suite scores as one run does.
+``DIR/FINGERPRINT/episode-NN.json`` as soon as it ends; the fingerprint hashes what the result
+depends on (suite, agent weights and metadata, pipeline, perception checkpoints, bevkit's
+version and source). Running the same evaluation again reuses its episodes and runs only the
+others, so an interrupted suite continues where it stopped; a different evaluation (or the same
+after a code change) gets a folder of its own. Episodes are seeded, so a resumed suite scores as
+one run does.
 """
 
 from __future__ import annotations
@@ -181,24 +182,22 @@ def evaluation_fingerprint(agent, suite: str, obs: str, used: dict) -> str:
         if f.suffix in (".safetensors", ".json") and not f.name.startswith("eval-"):
             h.update(f.name.encode())
             h.update(f.read_bytes())
+    code = hashlib.sha256()      # any change to bevkit's code may change the episodes
+    for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
+        code.update(f.read_bytes())
     key = {"suite": suite, "suite_hash": suite_hash(suite), "agent": agent.name,
-           "agent_files": h.hexdigest(), "obs": obs, "models": used, "bevkit": __version__}
+           "agent_files": h.hexdigest(), "obs": obs, "models": used, "bevkit": __version__,
+           "code": code.hexdigest()}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
 class EpisodeCache:
-    """Finished episode results of one evaluation, one JSON file each (see the module doc)."""
+    """Finished episode results of one evaluation, one JSON file each, under a subfolder named
+    by the evaluation's fingerprint (so different evaluations never mix; see the module doc)."""
 
     def __init__(self, folder, fingerprint: str):
-        self.folder, self.fingerprint = Path(folder), fingerprint
+        self.folder = Path(folder) / fingerprint
         self.folder.mkdir(parents=True, exist_ok=True)
-        stamp = self.folder / "fingerprint.txt"
-        if stamp.exists() and stamp.read_text().strip() != fingerprint:
-            raise BevkitError(
-                f"--cache {folder} holds episodes of a different evaluation (another agent, "
-                f"suite, pipeline, perception checkpoint or bevkit version); give another "
-                f"folder, or delete this one to start over")
-        stamp.write_text(fingerprint + "\n")
 
     def _path(self, index: int) -> Path:
         return self.folder / f"episode-{index:02d}.json"
