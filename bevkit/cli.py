@@ -306,6 +306,16 @@ def cmd_eval_drive(args) -> int:
     return 0
 
 
+def cmd_eval_strip(args) -> int:
+    from bevkit.report.figures import closed_loop_strip
+    out = _out_file(args.out, IMAGE_SUFFIXES)
+    res = closed_loop_strip(args.agent, args.obs, out, suite=args.suite, episode=args.episode,
+                            frames=args.frames, every_s=args.every, start_s=args.start,
+                            models=args.models)
+    print(json.dumps(res))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="bevkit", description=__doc__)
     ap.add_argument("--version", action="version", version=f"bevkit {__version__}")
@@ -432,6 +442,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "them when the same evaluation runs again (resume after an interruption)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval_drive)
+    p = ev.add_parser("strip", help="a closed-loop frame strip: cameras, privileged BEV and "
+                      "what the agent saw, for frames of one suite episode")
+    p.add_argument("--agent", required=True, help="a shipped agent name or an agent folder")
+    p.add_argument("--obs", help="observation pipeline (default: the agent's own)")
+    p.add_argument("--suite", default="endless-cpu", help="endless[-cpu|-tiny]")
+    p.add_argument("--episode", type=int, default=0, help="episode index in the suite")
+    p.add_argument("--frames", type=_positive(int), default=6)
+    p.add_argument("--every", type=_positive(float), default=5.0, help="seconds between frames")
+    p.add_argument("--start", type=_non_negative(float), default=5.0, help="first frame [s]")
+    p.add_argument("--models", metavar="KIND=PATH,...", help="as for eval drive")
+    p.add_argument("--out", required=True, help="PNG or JPG to write")
+    p.set_defaults(func=cmd_eval_strip)
 
     p = sub.add_parser("collect", help="record a dataset with the perturbed autopilot "
                        "(resumes an existing --out with the same config)")

@@ -139,6 +139,17 @@ def plan(c: StudyConfig) -> list[Step]:
             if exp == "gt_tl_binary":   # the same agent with the classifier's channel, frozen
                 steps.append(drive("pred_tl_binary_frozen", f"{runs}/{name}/agent",
                                    "pred_tl_binary", name, models))
+    # figures that need the simulator: a camera montage and a closed-loop frame strip of the
+    # first frozen privileged agent driving on SimpleBEV's roads and lanes
+    steps.append(Step("figure-cameras", ["sim", "cameras", "--town", "Town03", "--weather",
+                                         "sunset", "--preset", P, "--out",
+                                         f"{out}/figures/cameras.png"]))
+    if privileged:
+        steps.append(Step("figure-strip", ["eval", "strip", "--agent", privileged[0][0],
+                                           "--obs", "pred_road_lane", "--suite", c.suite,
+                                           "--frames", "4", "--every", "4", "--start", "4",
+                                           "--out", f"{out}/figures/closed_loop_strip.png"],
+                          env={"BEVKIT_MODELS": frozen_models}))
     steps.append(Step("report", ["report", "--preset", P, "--out", out]))
     return steps
 

@@ -94,3 +94,26 @@ def test_mean_std_is_the_sample_std():
     assert mean_std([0.5]) == (0.5, None)
     m, s = mean_std([0.8, 0.6])
     assert m == pytest.approx(0.7) and s == pytest.approx(0.1414213562)
+
+
+def test_closed_loop_strip_writes_one_column_per_frame(tmp_path):
+    import cv2
+    import torch
+
+    from bevkit.agents import save_agent
+    from bevkit.models.roach_policy import RoachPolicy
+    from bevkit.report.figures import CAPTION_PX, closed_loop_strip
+    torch.manual_seed(0)
+    save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
+                                                         "preset": "tiny", "seed": 0})
+    res = closed_loop_strip(str(tmp_path / "a"), None, tmp_path / "f" / "strip.png",
+                            suite="endless-tiny", frames=3, every_s=0.5, start_s=0.5, tile_px=48)
+    img = cv2.imread(str(tmp_path / "f" / "strip.png"))
+    # 3 columns of 48 px with 4 px gaps; cameras (3 side by side, 48 px wide), 2 captioned BEVs
+    # and the column caption
+    cam_h = round(48 * 160 / (3 * 320))    # tiny cameras keep the rig's 2:1 aspect
+    assert img.shape[1] == 3 * 48 + 2 * 4 and res["frames"] == 3
+    assert img.shape[0] == CAPTION_PX + cam_h + 2 * (CAPTION_PX + 48)
+    with pytest.raises(BevkitError, match="--episode 7 is not in suite endless-tiny"):
+        closed_loop_strip(str(tmp_path / "a"), None, tmp_path / "x.png", suite="endless-tiny",
+                          episode=7)

@@ -21,6 +21,11 @@ def test_cpu_plan_has_every_thesis_experiment():
     # the predicted-route agent: one seed, twice the budget (Table 4.5)
     pr = [s for n, s in steps.items() if n.startswith("train-pred-route")]
     assert len(pr) == 1 and pr[0].argv[-2:] == ["--minutes", "120.0"]
+    # the report's simulator figures come before the report
+    names = list(steps)
+    assert names.index("figure-cameras") < names.index("figure-strip") < names.index("report")
+    assert steps["figure-strip"].argv[:4] == ["eval", "strip", "--agent",
+                                              "runs/study-cpu/roach-cpu-s0/agent"]
     # closed-loop results land where `bevkit report` looks for them
     assert steps["drive-privileged-roach-cpu-s0"].stdout == "reports/cpu/drive/privileged/" \
                                                             "roach-cpu-s0.json"
