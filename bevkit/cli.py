@@ -188,15 +188,15 @@ def cmd_train_ppo(args) -> int:
 
 
 def _pos_weight(items) -> dict:
+    from bevkit.config import split_assignment
     out = {}
     for item in items or []:
-        name, sep, value = item.partition("=")
+        name, value = split_assignment(item, "--pos-weight", "CLASS=NUMBER", "lane=4")
         try:
-            out[name.strip()] = float(value)
+            out[name] = float(value)
         except ValueError:
-            sep = ""
-        if not sep or not name.strip():
-            raise BevkitError(f"--pos-weight expects CLASS=NUMBER (e.g. lane=4), got '{item}'")
+            raise BevkitError(f"--pos-weight expects CLASS=NUMBER (e.g. lane=4), got "
+                              f"'{item}'") from None
     return out
 
 

@@ -153,13 +153,22 @@ def load_json(text: str) -> Config:
     return from_dict(json.loads(text))
 
 
+def split_assignment(item, option: str, form: str, example: str) -> tuple[str, str]:
+    """``"NAME=VALUE"`` -> (NAME, VALUE), both stripped and non-empty: the one parser of the
+    command line's NAME=VALUE options (--set, --hp, --pos-weight, --models), each of which then
+    checks and types its own names and values."""
+    name, sep, value = str(item).partition("=")
+    name, value = name.strip(), value.strip()
+    if not sep or not name or not value:
+        raise BevkitError(f"{option} expects {form} (e.g. {example}), got '{item}'")
+    return name, value
+
+
 def apply_override(cfg: Config, assignment: str) -> None:
     """Apply one `section.field=value` override in place."""
-    if "=" not in assignment:
-        raise BevkitError(f"override '{assignment}' must look like section.field=value, "
-                          "for example sim.vehicles=20")
-    path, value = assignment.split("=", 1)
-    parts = path.strip().split(".")
+    path, value = split_assignment(assignment, "--set", "SECTION.FIELD=VALUE",
+                                   "sim.vehicles=20")
+    parts = path.split(".")
     obj: Any = cfg
     for p in parts[:-1]:
         if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):

@@ -271,9 +271,21 @@ def _cases():
         (f"{t} --agent roach-cpu-s0 --obs pred_road_lane --models "
          "simplebev={agents}/roach-cpu-s0", "PPO driving agent"),
         (f"{t} --agent roach-cpu-s0 --obs pred_road_lane --models lidar=x",
-         "bad model mapping 'lidar=x'"),
+         "unknown model kind 'lidar'"),
+        (f"{t} --agent roach-cpu-s0 --obs pred_road_lane --models simplebev=",
+         "--models expects KIND=PATH joined by commas"),
         (f"{t} --agent roach-cpu-s0 --video {{file}}", "is a file"),
         (f"{t} --agent roach-cpu-s0 --video {{out}} --video-episodes x", "--video-episodes"),
+    ]
+    t = "eval strip --suite endless-tiny"
+    c += [
+        (f"{t} --agent roach-cpu-s0 --episode 9 --out {{out}}/s.png",
+         "--episode 9 is not in suite endless-tiny; choose one of 0-1"),
+        (f"{t} --agent roach-cpu-s0 --out {{out}}/s.txt", ".png"),
+        (f"{t} --agent roach-cpu-s0 --frames 0 --out {{out}}/s.png", "--frames: must be positive"),
+        (f"{t} --agent roach-cpu-s0 --obs target_heatmap --out {{out}}/s.png",
+         "cannot run with 'target_heatmap'"),
+        (f"{t} --agent nosuch --out {{out}}/s.png", "nosuch"),
     ]
     t = "study --preset tiny --dry-run --runs {out}/runs --out {out}/results"
     c += [

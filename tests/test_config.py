@@ -22,7 +22,8 @@ def test_json_round_trip_and_overrides():
 
 @pytest.mark.parametrize("bad,msg", [
     ("sim.vehicles=many", "must be int"), ("sim.nope=1", "unknown field"),
-    ("nosection.x=1", "no section"), ("novalue", "section.field=value")])
+    ("nosection.x=1", "no section"), ("novalue", "expects SECTION.FIELD=VALUE"),
+    ("sim.vehicles=", "got 'sim.vehicles='"), ("=3", "e.g. sim.vehicles=20")])
 def test_bad_overrides_are_clear(bad, msg):
     with pytest.raises(BevkitError, match=msg):
         get_config("cpu", [bad])

@@ -114,6 +114,6 @@ def test_closed_loop_strip_writes_one_column_per_frame(tmp_path):
     cam_h = round(48 * 160 / (3 * 320))    # tiny cameras keep the rig's 2:1 aspect
     assert img.shape[1] == 3 * 48 + 2 * 4 and res["frames"] == 3
     assert img.shape[0] == CAPTION_PX + cam_h + 2 * (CAPTION_PX + 48)
-    with pytest.raises(BevkitError, match="--episode 7 is not in suite endless-tiny"):
+    with pytest.raises(BevkitError, match="--episode 7 is not in suite endless-tiny; choose one of 0-1"):
         closed_loop_strip(str(tmp_path / "a"), None, tmp_path / "x.png", suite="endless-tiny",
                           episode=7)

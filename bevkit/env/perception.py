@@ -54,6 +54,7 @@ import cv2
 import numpy as np
 
 from bevkit import BevkitError
+from bevkit.config import split_assignment
 
 KINDS = ("simplebev", "route", "redlight")
 STAGES = ("render", "simplebev", "route", "redlight")
@@ -89,10 +90,11 @@ def parse_models(text: str) -> dict:
         part = part.strip()
         if not part:
             continue
-        kind, sep, path = (s.strip() for s in part.partition("="))
-        if not sep or not path or kind not in KINDS:
-            raise BevkitError(f"bad model mapping '{part}': use KIND=PATH joined by commas, KIND "
-                              f"one of {', '.join(KINDS)} (e.g. simplebev=runs/sb,route=runs/rt)")
+        kind, path = split_assignment(part, "--models", "KIND=PATH joined by commas",
+                                      "simplebev=runs/sb,route=runs/rt")
+        if kind not in KINDS:
+            raise BevkitError(f"--models: unknown model kind '{kind}' in '{part}'; choose from "
+                              f"{', '.join(KINDS)} (e.g. simplebev=runs/sb,route=runs/rt)")
         out[kind] = path
     return out
 

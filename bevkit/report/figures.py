@@ -43,7 +43,8 @@ def closed_loop_strip(agent_ref: str, obs: str | None, out, suite: str = "endles
         raise BevkitError("--frames must be >= 1, --every positive and --start >= 0")
     episodes = suite_episodes(suite)
     if not 0 <= episode < len(episodes):
-        raise BevkitError(f"--episode {episode} is not in suite {suite} (0-{len(episodes) - 1})")
+        raise BevkitError(f"--episode {episode} is not in suite {suite}; choose one of "
+                          f"0-{len(episodes) - 1}")
     ep = episodes[episode]
     agent = load_agent(agent_ref)
     obs = obs or agent.pipeline
@@ -82,7 +83,7 @@ def closed_loop_strip(agent_ref: str, obs: str | None, out, suite: str = "endles
         if term or trunc:
             break
     if not columns:
-        raise BevkitError("the episode ended before the first sampled frame; lower --start")
+        raise BevkitError("the episode ended before the first sampled frame; use a smaller --start")
     gap = np.full((columns[0].shape[0], 4, 3), 255, np.uint8)
     img = np.concatenate([c for col in columns for c in (col, gap)][:-1], axis=1)
     out = Path(out)

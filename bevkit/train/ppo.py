@@ -716,16 +716,14 @@ def write_curve(out: Path, state: dict) -> None:
 
 def parse_hyperparameters(items) -> dict:
     """``["bc_steps=48000", "lr=3e-4"]`` -> {"bc_steps": "48000", ...} (typed by get_ppo_config)."""
+    from bevkit.config import split_assignment
     out = {}
     for item in items or []:
-        name, sep, value = str(item).partition("=")
-        name = name.strip()
-        if not sep or not name or not value.strip():
-            raise BevkitError(f"--hp expects NAME=VALUE (e.g. bc_steps=48000), got '{item}'")
+        name, value = split_assignment(item, "--hp", "NAME=VALUE", "bc_steps=48000")
         if name not in PPOConfig.__dataclass_fields__ or name == "preset":
             fields = ", ".join(f for f in PPOConfig.__dataclass_fields__ if f != "preset")
             raise BevkitError(f"--hp: unknown PPO hyper-parameter '{name}'; choose from {fields}")
-        out[name] = value.strip()
+        out[name] = value
     return out
 
 
