@@ -117,3 +117,34 @@ def test_closed_loop_strip_writes_one_column_per_frame(tmp_path):
     with pytest.raises(BevkitError, match="--episode 7 is not in suite endless-tiny; choose one of 0-1"):
         closed_loop_strip(str(tmp_path / "a"), None, tmp_path / "x.png", suite="endless-tiny",
                           episode=7)
+
+
+def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
+    from bevkit.report.study import paired_differences
+
+    def res(agent, ds_by_index):
+        m = sum(ds_by_index.values()) / len(ds_by_index)
+        return {"agent": agent, "mean": {"DS": m, "RC": m, "IS": 1.0},
+                "episodes": [{"index": i, "DS": v} for i, v in ds_by_index.items()]}
+    drive = {"privileged": [res("roach-cpu-s0", {0: 0.8, 1: 0.6, 2: 0.5}),
+                            res("roach-cpu-s1", {0: 0.4, 1: 0.9})],
+             # s0 lacks episode 2 here; s2 has no privileged run: neither counts
+             "pred_road_lane": [res("roach-cpu-s0", {0: 0.75, 1: 0.7}),
+                                res("roach-cpu-s1", {1: 0.5, 0: 0.6}),
+                                res("roach-cpu-s2", {0: 0.1})]}
+    d = paired_differences(drive, "pred_road_lane", "privileged")
+    diffs = [-0.05, 0.1, 0.2, -0.4]
+    m = sum(diffs) / 4
+    sd = (sum((x - m) ** 2 for x in diffs) / 3) ** 0.5
+    assert d["episodes"] == 4
+    assert d["mean"] == pytest.approx(m) and d["se"] == pytest.approx(sd / 2)
+    assert d["per_agent"] == pytest.approx({"roach-cpu-s0": 0.025, "roach-cpu-s1": -0.1})
+    assert paired_differences(drive, "pred_tl_binary_frozen", "gt_tl_binary") is None
+    root = tmp_path / "r"
+    for exp, rows in drive.items():
+        (root / "drive" / exp).mkdir(parents=True)
+        for r in rows:
+            (root / "drive" / exp / f"{r['agent']}.json").write_text(json.dumps(r))
+    text = write_report(root)
+    assert ("| predicted roads and lanes (no fine-tuning) | privileged expert | 4 | "
+            f"{m:+.3f} +- {sd / 2:.3f} | roach-cpu-s0 +0.025, roach-cpu-s1 -0.100 |") in text

@@ -187,7 +187,13 @@ def findings(iou4, iou2, drive) -> list[str]:
                    f"{'reproduced' if ped == min((r['iou'] or 0) for r in iou4['classes'].values()) else 'not reproduced'}"  # noqa: E501
                    " (lowest of the four classes).")
     r, pr = paired("pred_road_lane")
-    if pr is not None and r is not None:
+    pd = paired_differences(drive, "pred_road_lane", "privileged")
+    if pd is not None:
+        se = f" +- {pd['se']:.3f} (s.e.)" if pd["se"] is not None else ""
+        out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
+                   f"DS): {'reproduced' if pd['mean'] >= -0.1 else 'not reproduced'} (bevkit "
+                   f"{pd['mean']:+.3f}{se} over {pd['episodes']} paired episodes).")
+    elif pr is not None and r is not None:
         out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
                    f"DS): {'reproduced' if pr - r <= 0.1 else 'not reproduced'} (bevkit "
                    f"{r - pr:+.3f} against the same seeds' privileged agents).")
@@ -225,6 +231,49 @@ def findings(iou4, iou2, drive) -> list[str]:
                    f"classifier's channel, no fine-tuning: DS {f:.3f} against {pf:.3f} with the "
                    f"ground-truth channel ({f - pf:+.3f}).")
     return out
+
+
+# experiments that drive the same agents as another one, on the same episodes: a swap of inputs
+# without retraining, so the per-episode differences are paired
+PAIRED = {"pred_road_lane": "privileged", "pred_tl_binary_frozen": "gt_tl_binary"}
+
+
+def paired_differences(drive: dict, exp: str, base: str) -> dict | None:
+    """DS of ``exp`` minus ``base`` for the agents in both, episode by episode (matched by
+    suite index): mean and standard error over the episodes, and each agent's suite mean."""
+    a = {r.get("agent"): r for r in drive.get(exp, []) if r.get("episodes")}
+    b = {r.get("agent"): r for r in drive.get(base, []) if r.get("episodes")}
+    diffs, per_agent = [], {}
+    for agent in sorted(set(a) & set(b)):
+        eb = {e["index"]: e["DS"] for e in b[agent]["episodes"]}
+        d = [e["DS"] - eb[e["index"]] for e in a[agent]["episodes"] if e["index"] in eb]
+        if d:
+            diffs += d
+            per_agent[agent] = sum(d) / len(d)
+    if not diffs:
+        return None
+    m, sd = mean_std(diffs)
+    se = sd / math.sqrt(len(diffs)) if sd is not None else None
+    return {"mean": m, "se": se, "episodes": len(diffs), "per_agent": per_agent}
+
+
+def paired_table(drive: dict) -> str:
+    rows = [(exp, base, paired_differences(drive, exp, base)) for exp, base in PAIRED.items()]
+    rows = [r for r in rows if r[2]]
+    if not rows:
+        return ""
+    lines = ["### Paired differences (same agents, same episodes)", "",
+             "DS with the swapped input minus DS with the input the agents were trained on, "
+             "episode by episode; mean +- standard error over the episodes (agents pooled). "
+             "Episodes diverge after the first differing action, so single episodes swing "
+             "widely; the pooled mean is what bounds a loss.", "",
+             "| swap | baseline | episodes | DS difference | per agent |", "|---|---|---|---|---|"]
+    for exp, base, d in rows:
+        per = ", ".join(f"{k} {v:+.3f}" for k, v in d["per_agent"].items())
+        cell = f"{d['mean']:+.3f}" + (f" +- {d['se']:.3f}" if d["se"] is not None else "")
+        lines.append(f"| {EXPERIMENTS[exp][0]} | {EXPERIMENTS[base][0]} | {d['episodes']} | "
+                     f"{cell} | {per} |")
+    return "\n".join(lines) + "\n"
 
 
 # result folders under drive/ that are not thesis experiments, shown in their own table
@@ -285,9 +334,9 @@ def write_report(root: Path, preset: str = "cpu") -> str:
               "std over agents (seeds).", ""]
     for t in TABLE_TITLES:
         parts.append(drive_table(t, drive))
-    ref = reference_table(drive)
-    if ref:
-        parts.append(ref)
+    for extra in (paired_table(drive), reference_table(drive)):
+        if extra:
+            parts.append(extra)
     suites = sorted({r.get("suite", "?") for rows in drive.values() for r in rows})
     if suites:
         parts.append(f"Suites: {', '.join(suites)}.\n")
@@ -314,5 +363,5 @@ def write_report(root: Path, preset: str = "cpu") -> str:
     return text
 
 
-__all__ = ["EXPERIMENTS", "THESIS_41", "THESIS_42", "drive_results", "findings", "mean_std",
-           "write_report"]
+__all__ = ["EXPERIMENTS", "PAIRED", "THESIS_41", "THESIS_42", "drive_results", "findings",
+           "mean_std", "paired_differences", "write_report"]
