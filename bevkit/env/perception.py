@@ -93,8 +93,9 @@ def parse_models(text: str) -> dict:
         kind, path = split_assignment(part, "--models", "KIND=PATH joined by commas",
                                       "simplebev=runs/sb,route=runs/rt")
         if kind not in KINDS:
-            raise BevkitError(f"--models: unknown model kind '{kind}' in '{part}'; choose from "
-                              f"{', '.join(KINDS)} (e.g. simplebev=runs/sb,route=runs/rt)")
+            raise BevkitError(f"--models: unknown model kind '{kind}' in '{part}'; use KIND=PATH "
+                              f"with KIND one of {', '.join(KINDS)} (e.g. "
+                              f"simplebev=runs/sb,route=runs/rt)")
         out[kind] = path
     return out
 
