@@ -61,14 +61,11 @@ class Obstacles:
     lane: np.ndarray
     s: np.ndarray
     speed: np.ndarray
-    walker: np.ndarray | None = None
+    walker: np.ndarray
 
     @staticmethod
     def empty():
-        return Obstacles(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-
-    def walkers(self) -> np.ndarray:
-        return np.zeros(len(self.lane), bool) if self.walker is None else self.walker
+        return Obstacles(np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0, bool))
 
 
 class Traffic:
@@ -172,7 +169,7 @@ class Traffic:
         b_lane = np.concatenate([self.lane, extra.lane])
         b_s = np.concatenate([self.s - L / 2, extra.s])
         b_v = np.concatenate([self.speed, extra.speed])
-        walker = np.concatenate([np.zeros(n, bool), extra.walkers()])
+        walker = np.concatenate([np.zeros(n, bool), extra.walker])
         keys = b_lane * KEY + b_s + 50.0
         order = np.argsort(keys, kind="stable")
         keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
