@@ -104,15 +104,13 @@ def suite_hash(name: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None,
-                models=None) -> dict:
-    """Run one suite episode with a frozen agent; returns its scores."""
+def start_episode(agent, episode: dict, obs: str, models=None, expert: bool = False,
+                  max_steps: int | None = None):
+    """The env of one suite episode, reset to its first observation: (env, obs, info). The
+    episode's own length unless ``max_steps`` is given."""
     import torch
-    from bevkit.agents import load_agent
-    from bevkit.env.roach_env import REASONS, RoachEnv
+    from bevkit.env.roach_env import RoachEnv
     torch.set_num_threads(1)
-    agent = load_agent(agent_ref, obs)
-    expert = getattr(agent, "uses_expert", False)   # the autopilot reference driver
     env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
                    towns=[episode["town"]], training=False, route_mode=episode["route_mode"],
                    models=models, expert=expert)
@@ -124,10 +122,24 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     else:
         options["route_length_m"] = tuple(episode["route_length_m"])
         options["max_steps"] = 10 ** 9  # set below from the planned length
+    if max_steps is not None:
+        options["max_steps"] = max_steps
     o, info = env.reset(seed=episode["seed"], options=options)
-    if episode["route_mode"] == "route":
+    if episode["route_mode"] == "route" and max_steps is None:
         length = float(len(env.world.route.points))
         env.episode_max_steps = int(round((length / ROUTE_SPEED_MPS + ROUTE_SLACK_S) / dt))
+    return env, o, info
+
+
+def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None,
+                models=None) -> dict:
+    """Run one suite episode with a frozen agent; returns its scores."""
+    from bevkit.agents import load_agent
+    from bevkit.env.roach_env import REASONS
+    agent = load_agent(agent_ref, obs)
+    expert = getattr(agent, "uses_expert", False)   # the autopilot reference driver
+    env, o, info = start_episode(agent, episode, obs, models, expert)
+    dt = env.cfg.sim.dt
     writer = composer = None
     if video:
         from bevkit.render.video import VideoComposer, VideoWriter

@@ -33,11 +33,8 @@ def closed_loop_strip(agent_ref: str, obs: str | None, out, suite: str = "endles
                       episode: int = 0, frames: int = 6, every_s: float = 5.0,
                       start_s: float = 5.0, models=None, tile_px: int = 192) -> dict:
     """Drive one suite episode and write the strip (see the module doc); returns a summary."""
-    import torch
-
     from bevkit.agents import load_agent
-    from bevkit.env.roach_env import RoachEnv
-    from bevkit.eval.drive import suite_episodes
+    from bevkit.eval.drive import start_episode, suite_episodes
     from bevkit.render.scene import CameraRenderer, montage
     if frames < 1 or every_s <= 0 or start_s < 0:
         raise BevkitError("--frames must be >= 1, --every positive and --start >= 0")
@@ -49,14 +46,10 @@ def closed_loop_strip(agent_ref: str, obs: str | None, out, suite: str = "endles
     agent = load_agent(agent_ref)
     obs = obs or agent.pipeline
     agent.check_obs(obs)
-    torch.set_num_threads(1)
-    env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
-                   towns=[ep["town"]], training=False, route_mode="endless", models=models)
-    dt = env.cfg.sim.dt
+    from bevkit.config import get_config
+    dt = get_config(agent.meta.get("env_preset", agent.preset)).sim.dt
     wanted = {int(round((start_s + k * every_s) / dt)) for k in range(frames)}
-    options = {k: ep[k] for k in ("town", "seed", "vehicles", "pedestrians", "weather")}
-    options.update(route_mode="endless", max_steps=max(wanted) + 1)
-    o, info = env.reset(seed=ep["seed"], options=options)
+    env, o, info = start_episode(agent, ep, obs, models, max_steps=max(wanted) + 1)
     cams = CameraRenderer(env.world.town, seed=ep["seed"])
     same_layout = o["bev"].shape[0] == N_ROACH_CHANNELS
     columns = []
