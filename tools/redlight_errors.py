@@ -1,0 +1,109 @@
+"""Where the red-light classifier errs (issue 6 diagnosis): its val-split errors by light style,
+split by the frame's place in its episode's red-light label sequence and by the ego's speed.
+
+    python tools/redlight_errors.py --ckpt checkpoints/redlight-cpu --data datasets/cpu [--json]
+
+Each val frame gets a context from its episode's label sequence (read with plain pyarrow):
+- positives: ``onset`` (the first 10 frames, 1 s, of a red-light stretch), ``stopped`` (later
+  frames with speed < 0.5 m/s: waiting at the line), ``moving`` (the rest);
+- negatives: ``before`` (within 10 frames before a stretch starts: approaching the zone),
+  ``after`` (within 10 frames after one ends: the light turned green or the ego left the zone),
+  ``stopped`` (elsewhere, speed < 0.5 m/s), ``moving`` (the rest).
+Errors at the threshold the closed loop uses (the checkpoint's calibrated one) are counted per
+context. Errors bunched at ``onset``/``before`` are the label's 8 m boundary, which an image
+shows only as a small change of scale; ``stopped`` misses are lamps out of view at the line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pads
+
+EDGE = 10               # frames (1 s at 10 Hz) on either side of a label change
+STOPPED_MPS = 0.5
+
+
+def label_context(red: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """Per frame of one episode, the context name of the module docstring."""
+    red = np.asarray(red).astype(bool)
+    prev = np.concatenate([[False], red[:-1]])
+    starts = np.flatnonzero(red & ~prev)          # first frame of each red stretch
+    ends = np.flatnonzero(~red & prev)            # first frame after each stretch
+    ctx = np.empty(len(red), object)
+    for i in range(len(red)):
+        stopped = speed[i] < STOPPED_MPS
+        if red[i]:
+            onset = i - starts[starts <= i].max() < EDGE
+            ctx[i] = "onset" if onset else ("stopped" if stopped else "moving")
+        elif np.any((starts > i) & (starts - i <= EDGE)):
+            ctx[i] = "before"
+        elif np.any((ends <= i) & (i - ends < EDGE)):
+            ctx[i] = "after"
+        else:
+            ctx[i] = "stopped" if stopped else "moving"
+    return ctx
+
+
+def main(argv=None) -> dict:
+    import torch
+    from bevkit.data.dataset import BevDataset, read_meta
+    from bevkit.eval.redlight import light_style
+    from bevkit.train import redlight as T
+    from bevkit.train.supervised import read_record
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", default="checkpoints/redlight-cpu")
+    ap.add_argument("--data", default="datasets/cpu")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    folder, _ = read_record(a.ckpt, "redlight")
+    model, rec = T.load(folder, read_meta(Path(a.data)))
+    cfg = model.cfg
+    ds = BevDataset(a.data, a.split, preset=rec["preset"], fields=("cameras", "red_light"),
+                    cameras=cfg.cameras, camera_size=(cfg.image_width, cfg.image_height),
+                    fast_decode=True)
+    idx = np.arange(len(ds))
+    y, s = T.score(model, ds, idx, 16, "cpu", desc="score", progress=True)
+    thr = T.threshold_of(rec)
+    table = pads.dataset(Path(a.data) / "data", format="parquet").to_table(
+        columns=["episode_id", "frame", "speed", "red_light"])
+    cols = {k: table[k].to_numpy() for k in ("episode_id", "frame", "speed", "red_light")}
+    ctx_of = {}
+    for ep in np.unique(cols["episode_id"]):
+        m = np.flatnonzero(cols["episode_id"] == ep)
+        m = m[np.argsort(cols["frame"][m])]
+        ctx_of[int(ep)] = label_context(cols["red_light"][m], cols["speed"][m])
+    out = {"ckpt": str(a.ckpt), "threshold": thr, "frames": int(len(idx)), "styles": {}}
+    for style in ("near", "far"):
+        rows = {}
+        for i in idx:
+            e, f = ds.locate(int(i))
+            if light_style(ds.ep_town[e]) != style:
+                continue
+            c = ctx_of[int(ds.ep_id[e])][f]
+            label, pred = int(y[i]), bool(s[i] >= thr)
+            r = rows.setdefault(("red " if label else "not red ") + c, [0, 0])
+            r[0] += 1
+            r[1] += int(pred != bool(label))
+        out["styles"][style] = {k: {"frames": v[0], "errors": v[1],
+                                    "error_rate": round(v[1] / max(1, v[0]), 3)}
+                                for k, v in sorted(rows.items())}
+    if a.json:
+        print(json.dumps(out, indent=1))
+    else:
+        print(f"threshold {thr:.3f}, {len(idx)} {a.split} frames")
+        for style, rows in out["styles"].items():
+            print(f"\n{style}-side lights\n| context | frames | errors | error rate |\n|---|---|---|---|")
+            for k, v in rows.items():
+                print(f"| {k} | {v['frames']} | {v['errors']} | {v['error_rate']:.3f} |")
+    return out
+
+
+if __name__ == "__main__":
+    main()
