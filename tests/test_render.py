@@ -11,6 +11,7 @@ from bevkit.render.camera import Camera, CameraRig, default_rig
 from bevkit.render.demo import add_vehicle, busy_snapshot, ego_at_light, empty_snapshot
 from bevkit.render.scene import CameraRenderer, montage
 from bevkit.render.weather import PRESETS, Weather, preset, sample_weather
+from bevkit.sim.ego import EGO_LENGTH
 from bevkit.sim.layouts import get_town
 
 
@@ -211,3 +212,25 @@ def test_scaled_rig_and_empty_town(town):
     snap = empty_snapshot(*open_ground(town), len(town.lights))
     out = r.render(snap, preset("sunset"))
     assert all(v.shape == (32, 64, 3) for v in out.values())
+
+
+@pytest.mark.parametrize("name", ["Town01", "Town02"])
+def test_near_side_lamps_seen_from_the_stop_line(name):
+    """A car standing at a near-side stop line (its centre half a car length + 0.5 m before
+    the line, where the autopilot stops) sees its own light's lit lamp whole, red or green, in
+    the front or right camera: red and green at the line must not render the same images
+    (reports/cpu/redlight). A 0.4 m lamp 5 m away covers about 100 px at 320x160."""
+    town = get_town(name)
+    r = CameraRenderer(town)
+    for li in range(len(town.lights)):
+        xy, yaw, _ = ego_at_light(town, li, EGO_LENGTH / 2 + 0.5)
+        snap = empty_snapshot(xy, yaw, len(town.lights))
+        seen = {}
+        for st in (0, 2):
+            snap.light_state = np.full(len(town.lights), 1)        # the others yellow
+            snap.light_state[li] = st
+            imgs = r.render(snap, preset("noon"))
+            px = [_lamp_pixels(imgs[c]) for c in ("cam_front", "cam_right")]
+            seen[st] = (sum(int(p[1].sum()) for p in px), sum(int(p[0].sum()) for p in px))
+        assert seen[2][1] >= 40 and seen[2][0] == 0, f"{name} light {li}: red not seen at the line"
+        assert seen[0][0] >= 40 and seen[0][1] == 0, f"{name} light {li}: green not seen"

@@ -28,6 +28,7 @@ SIDEWALK_WIDTH = 2.5
 CROSSWALK_WIDTH = 3.0
 SAMPLE_DS = 0.5          # lane sampling step of the fast path [m]
 STOP_SETBACK = 3.0       # stop line before the mouth of a junction [m]
+NEAR_POLE_PAST_LINE_M = 1.5   # a near-side light's pole stands this far past its stop line
 INDEX_CELL = 8.0         # spatial-index cell [m]
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -653,7 +654,10 @@ class _Builder:
             fwd = np.array([math.cos(h), math.sin(h)])
             right = np.array([math.sin(h), -math.cos(h)])
             if L.light_style == "near":
-                pole = b + right * 1.8 - fwd * 0.5
+                # beside the crosswalk, past the stop line: a car standing at the line sees
+                # the whole housing in its right camera (at the line itself the housing is
+                # above the image and edge-on; reports/cpu/redlight)
+                pole = b + right * 1.8 + fwd * NEAR_POLE_PAST_LINE_M
             else:  # far side: across the junction, beyond the far crosswalk, right of the lane
                 # beside the widest road of the junction, at the sidewalk's back edge
                 pole = centre + fwd * (self.box[n] + CROSSWALK_WIDTH + 1.5) + right * (
