@@ -9,8 +9,8 @@ Each val frame gets a context from its episode's label sequence (read with plain
 - negatives: ``before`` (within 10 frames before a stretch starts: approaching the zone),
   ``after`` (within 10 frames after one ends: the light turned green or the ego left the zone),
   ``stopped`` (elsewhere, speed < 0.5 m/s), ``moving`` (the rest).
-Errors at the threshold the closed loop uses (the checkpoint's calibrated one) are counted per
-context. Errors bunched at ``onset``/``before`` are the label's 8 m boundary, which an image
+Errors at the threshold the closed loop uses (the checkpoint's calibrated one, or
+``--threshold``) are counted per context. Errors bunched at ``onset``/``before`` are the label's 8 m boundary, which an image
 shows only as a small change of scale; ``stopped`` misses are lamps out of view at the line.
 """
 
@@ -59,6 +59,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--ckpt", default="checkpoints/redlight-cpu")
     ap.add_argument("--data", default="datasets/cpu")
     ap.add_argument("--split", default="val")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="decision threshold (default: the checkpoint's calibrated one)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -70,7 +72,7 @@ def main(argv=None) -> dict:
                     fast_decode=True)
     idx = np.arange(len(ds))
     y, s = T.score(model, ds, idx, 16, "cpu", desc="score", progress=True)
-    thr = T.threshold_of(rec)
+    thr = T.threshold_of(rec) if a.threshold is None else a.threshold
     table = pads.dataset(Path(a.data) / "data", format="parquet").to_table(
         columns=["episode_id", "frame", "speed", "red_light"])
     cols = {k: table[k].to_numpy() for k in ("episode_id", "frame", "speed", "red_light")}
