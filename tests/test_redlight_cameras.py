@@ -142,6 +142,7 @@ def test_training_calibrates_on_held_out_train_episodes_and_eval_reports_both(
     assert c["styles"]["all"]["n"] == res["styles"]["all"]["n"] == 30
     md = (tmp_path / "redlight_val.md").read_text()
     assert "Threshold 0.50 (uncalibrated)" in md and "Calibrated threshold" in md
+    assert "max F1 on 15 frames of 1 held-out train episodes" in md
     assert "cam_front, cam_right" in md
 
 

@@ -72,8 +72,9 @@ def table(result: dict) -> str:
     cal = result.get("calibrated")
     if cal:
         c = cal["calibration"] or {}
-        where = ("held-out train episodes" if c.get("held_out") else "train frames seen in "
-                 "training")
+        n_ep = len(c.get("episodes") or ())
+        where = (f"frames of {n_ep} held-out train episodes" if c.get("held_out") else
+                 "train frames seen in training")
         lines += ["", f"Calibrated threshold {cal['threshold']:.3f} (max F1 on {c.get('frames')} "
                   f"{where}; used in the closed loop):", ""]
         lines += _style_rows(cal["styles"])
