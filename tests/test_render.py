@@ -225,12 +225,14 @@ def test_near_side_lamps_seen_from_the_stop_line(name):
     for li in range(len(town.lights)):
         xy, yaw, _ = ego_at_light(town, li, EGO_LENGTH / 2 + 0.5)
         snap = empty_snapshot(xy, yaw, len(town.lights))
-        seen = {}
+        lit = {}                      # light state -> (red px, green px) over both cameras
         for st in (0, 2):
             snap.light_state = np.full(len(town.lights), 1)        # the others yellow
             snap.light_state[li] = st
             imgs = r.render(snap, preset("noon"))
             px = [_lamp_pixels(imgs[c]) for c in ("cam_front", "cam_right")]
-            seen[st] = (sum(int(p[1].sum()) for p in px), sum(int(p[0].sum()) for p in px))
-        assert seen[2][1] >= 40 and seen[2][0] == 0, f"{name} light {li}: red not seen at the line"
-        assert seen[0][0] >= 40 and seen[0][1] == 0, f"{name} light {li}: green not seen"
+            lit[st] = (sum(int(red.sum()) for red, _ in px), sum(int(g.sum()) for _, g in px))
+        red_r, green_r = lit[2]
+        red_g, green_g = lit[0]
+        assert red_r >= 40 and green_r == 0, f"{name} light {li}: red not seen at the line"
+        assert green_g >= 40 and red_g == 0, f"{name} light {li}: green not seen"

@@ -10,8 +10,9 @@ Each val frame gets a context from its episode's label sequence (read with plain
   ``after`` (within 10 frames after one ends: the light turned green or the ego left the zone),
   ``stopped`` (elsewhere, speed < 0.5 m/s), ``moving`` (the rest).
 Errors at the threshold the closed loop uses (the checkpoint's calibrated one, or
-``--threshold``) are counted per context. Errors bunched at ``onset``/``before`` are the label's 8 m boundary, which an image
-shows only as a small change of scale; ``stopped`` misses are lamps out of view at the line.
+``--threshold``) are counted per context. Errors bunched at ``onset``/``before`` are the label's
+8 m boundary, which an image shows only as a small change of scale; ``stopped`` misses are lamps
+out of view at the line.
 """
 
 from __future__ import annotations
@@ -73,36 +74,37 @@ def main(argv=None) -> dict:
     idx = np.arange(len(ds))
     y, s = T.score(model, ds, idx, 16, "cpu", desc="score", progress=True)
     thr = T.threshold_of(rec) if a.threshold is None else a.threshold
+    # the split's episodes only, each frame's context from its episode's label sequence
     table = pads.dataset(Path(a.data) / "data", format="parquet").to_table(
-        columns=["episode_id", "frame", "speed", "red_light"])
+        columns=["episode_id", "frame", "speed", "red_light"],
+        filter=pads.field("episode_id").isin([int(e) for e in ds.ep_id]))
     cols = {k: table[k].to_numpy() for k in ("episode_id", "frame", "speed", "red_light")}
     ctx_of = {}
     for ep in np.unique(cols["episode_id"]):
         m = np.flatnonzero(cols["episode_id"] == ep)
         m = m[np.argsort(cols["frame"][m])]
         ctx_of[int(ep)] = label_context(cols["red_light"][m], cols["speed"][m])
-    out = {"ckpt": str(a.ckpt), "threshold": thr, "frames": int(len(idx)), "styles": {}}
-    for style in ("near", "far"):
-        rows = {}
-        for i in idx:
-            e, f = ds.locate(int(i))
-            if light_style(ds.ep_town[e]) != style:
-                continue
-            c = ctx_of[int(ds.ep_id[e])][f]
-            label, pred = int(y[i]), bool(s[i] >= thr)
-            r = rows.setdefault(("red " if label else "not red ") + c, [0, 0])
-            r[0] += 1
-            r[1] += int(pred != bool(label))
-        out["styles"][style] = {k: {"frames": v[0], "errors": v[1],
-                                    "error_rate": round(v[1] / max(1, v[0]), 3)}
-                                for k, v in sorted(rows.items())}
+    style_of = {t: light_style(t) for t in set(ds.ep_town)}
+    rows = {"near": {}, "far": {}}         # style -> "red CONTEXT" -> [frames, errors]
+    for i in idx:
+        e, f = ds.locate(int(i))
+        label = bool(y[i])
+        key = ("red " if label else "not red ") + ctx_of[int(ds.ep_id[e])][f]
+        r = rows[style_of[ds.ep_town[e]]].setdefault(key, [0, 0])
+        r[0] += 1
+        r[1] += int(bool(s[i] >= thr) != label)
+    out = {"ckpt": str(a.ckpt), "threshold": thr, "frames": int(len(idx)),
+           "styles": {style: {k: {"frames": n, "errors": err, "error_rate": round(err / n, 3)}
+                              for k, (n, err) in sorted(r.items())}
+                      for style, r in rows.items()}}
     if a.json:
         print(json.dumps(out, indent=1))
     else:
         print(f"threshold {thr:.3f}, {len(idx)} {a.split} frames")
-        for style, rows in out["styles"].items():
-            print(f"\n{style}-side lights\n| context | frames | errors | error rate |\n|---|---|---|---|")
-            for k, v in rows.items():
+        for style, by_context in out["styles"].items():
+            print(f"\n{style}-side lights\n| context | frames | errors | error rate |\n"
+                  "|---|---|---|---|")
+            for k, v in by_context.items():
                 print(f"| {k} | {v['frames']} | {v['errors']} | {v['error_rate']:.3f} |")
     return out
 

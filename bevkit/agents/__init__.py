@@ -73,6 +73,7 @@ class Agent:
         self.name = meta.get("name", folder.name)
         self.pipeline = meta["obs"]
         self.preset = meta["preset"]
+        self.env_preset = meta.get("env_preset", self.preset)     # the env it drives in
 
     @torch.no_grad()
     def act(self, obs: dict, deterministic: bool = True) -> np.ndarray:
@@ -101,7 +102,7 @@ class Autopilot:
 
     def __init__(self, preset: str = "cpu"):
         self.folder = Path(self.name)
-        self.preset = preset
+        self.preset = self.env_preset = preset
         self.meta = {"name": self.name, "preset": preset, "obs": "privileged"}
         self.pipeline = "privileged"
 

@@ -111,7 +111,7 @@ def start_episode(agent, episode: dict, obs: str, models=None, expert: bool = Fa
     import torch
     from bevkit.env.roach_env import RoachEnv
     torch.set_num_threads(1)
-    env = RoachEnv(preset=agent.meta.get("env_preset", agent.preset), obs=obs,
+    env = RoachEnv(preset=agent.env_preset, obs=obs,
                    towns=[episode["town"]], training=False, route_mode=episode["route_mode"],
                    models=models, expert=expert)
     dt = env.cfg.sim.dt
@@ -247,7 +247,7 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     from bevkit.env.pipelines import Pipeline
     pipe = Pipeline(obs)
     # the checkpoints of a pred_* pipeline, checked against the agent's env before any episode
-    cfg = get_config(agent.meta.get("env_preset", agent.preset))
+    cfg = get_config(agent.env_preset)
     models = resolve_models(models)
     used = {k: describe(k, *check_model(k, models[k], cfg, pipe.spec)) for k in pipe.model_kinds}
     models = {k: models[k] for k in pipe.model_kinds} or None

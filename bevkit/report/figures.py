@@ -47,7 +47,7 @@ def closed_loop_strip(agent_ref: str, obs: str | None, out, suite: str = "endles
     obs = obs or agent.pipeline
     agent.check_obs(obs)
     from bevkit.config import get_config
-    dt = get_config(agent.meta.get("env_preset", agent.preset)).sim.dt
+    dt = get_config(agent.env_preset).sim.dt
     wanted = {int(round((start_s + k * every_s) / dt)) for k in range(frames)}
     env, o, info = start_episode(agent, ep, obs, models, max_steps=max(wanted) + 1)
     cams = CameraRenderer(env.world.town, seed=ep["seed"])
