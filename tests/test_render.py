@@ -216,23 +216,28 @@ def test_scaled_rig_and_empty_town(town):
 
 @pytest.mark.parametrize("name", ["Town01", "Town02"])
 def test_near_side_lamps_seen_from_the_stop_line(name):
-    """A car standing at a near-side stop line (its centre half a car length + 0.5 m before
-    the line, where the autopilot stops) sees its own light's lit lamp whole, red or green, in
-    the front or right camera: red and green at the line must not render the same images
-    (reports/cpu/redlight). A 0.4 m lamp 5 m away covers about 100 px at 320x160."""
+    """A car anywhere in a near-side stop zone sees its own light's lit lamp whole, red or
+    green, in the front or right camera: red and green must not render the same images there
+    (reports/cpu/redlight). The ego centre stands from 0 m (the nose 2.3 m past the line: the
+    autopilot overshoots that far under its perturbations) to 8 m (the zone's end) before the
+    line. A 0.4 m lamp 5 m away covers about 100 px at 320x160. The session-6 lights (the head
+    1.5 m higher, facing straight down the approach) showed 0 px with the centre 0.7 m before
+    the line and 36-75 px at 1.0-2.0 m."""
     town = get_town(name)
     r = CameraRenderer(town)
     for li in range(len(town.lights)):
-        xy, yaw, _ = ego_at_light(town, li, EGO_LENGTH / 2 + 0.5)
-        snap = empty_snapshot(xy, yaw, len(town.lights))
-        lit = {}                      # light state -> (red px, green px) over both cameras
-        for st in (0, 2):
-            snap.light_state = np.full(len(town.lights), 1)        # the others yellow
-            snap.light_state[li] = st
-            imgs = r.render(snap, preset("noon"))
-            px = [_lamp_pixels(imgs[c]) for c in ("cam_front", "cam_right")]
-            lit[st] = (sum(int(red.sum()) for red, _ in px), sum(int(g.sum()) for _, g in px))
-        red_r, green_r = lit[2]
-        red_g, green_g = lit[0]
-        assert red_r >= 40 and green_r == 0, f"{name} light {li}: red not seen at the line"
-        assert green_g >= 40 and red_g == 0, f"{name} light {li}: green not seen"
+        for before_m in (0.0, 0.7, 1.5, EGO_LENGTH / 2 + 0.5, 5.0, 8.0):
+            xy, yaw, _ = ego_at_light(town, li, before_m)
+            snap = empty_snapshot(xy, yaw, len(town.lights))
+            lit = {}                      # light state -> (red px, green px) over both cameras
+            for st in (0, 2):
+                snap.light_state = np.full(len(town.lights), 1)        # the others yellow
+                snap.light_state[li] = st
+                imgs = r.render(snap, preset("noon"))
+                px = [_lamp_pixels(imgs[c]) for c in ("cam_front", "cam_right")]
+                lit[st] = (sum(int(red.sum()) for red, _ in px),
+                           sum(int(g.sum()) for _, g in px))
+            (red_r, green_r), (red_g, green_g) = lit[2], lit[0]
+            where = f"{name} light {li}, {before_m:.1f} m before the line"
+            assert red_r >= 100 and green_r == 0, f"{where}: red not seen ({red_r} px)"
+            assert green_g >= 100 and red_g == 0, f"{where}: green not seen ({green_g} px)"

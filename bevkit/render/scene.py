@@ -43,7 +43,9 @@ _SLOW_FIELDS = ("cloudiness", "precipitation", "precipitation_deposits", "wetnes
 MIN_AREA = 0.3               # faces smaller than this [px^2] are skipped
 GAIN_SCALE = 2.0              # ground gain maps store gain / GAIN_SCALE * 255
 
-HOUSING = {"near": (2.9, 4.35, 0.55, 0.42, 0.4), "far": (3.9, 6.0, 0.85, 0.5, 0.6)}
+# (z0, z1, width, depth, lamp size) [m]. A near-side (European) head hangs low on its pole, as
+# real ones do (bottom about 2.4 m): a car standing at the line then has it in its right camera
+HOUSING = {"near": (2.4, 3.85, 0.55, 0.42, 0.4), "far": (3.9, 6.0, 0.85, 0.5, 0.6)}
 RANGE = {"vehicle": 90.0, "pedestrian": 60.0, "building": 140.0, "prop": 70.0, "light": 110.0}
 
 GLASS = np.array([72.0, 58.0, 48.0])

@@ -29,6 +29,8 @@ CROSSWALK_WIDTH = 3.0
 SAMPLE_DS = 0.5          # lane sampling step of the fast path [m]
 STOP_SETBACK = 3.0       # stop line before the mouth of a junction [m]
 NEAR_POLE_PAST_LINE_M = 1.5   # a near-side light's pole stands this far past its stop line
+NEAR_HOUSING_TOE_DEG = 30.0   # ... and its lamps turn this far from the approach's axis, towards
+                              # its lane, so a car standing at the line still sees them face on
 INDEX_CELL = 8.0         # spatial-index cell [m]
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -662,9 +664,10 @@ class _Builder:
                 # beside the widest road of the junction, at the sidewalk's back edge
                 pole = centre + fwd * (self.box[n] + CROSSWALK_WIDTH + 1.5) + right * (
                     self.box[n] - 1.0 + SIDEWALK_WIDTH - 0.4)
+            toe = math.radians(NEAR_HOUSING_TOE_DEG) if L.light_style == "near" else 0.0
             li = len(self.lights)
             self.lights.append(Light(jid, group, list(ids), np.stack([a, b]), h, pole,
-                                     float(wrap_angle(h + math.pi))))
+                                     float(wrap_angle(h + math.pi - toe))))
             j.lights.append(li)
             for lid in ids:
                 self.approach_light[lid] = li
