@@ -32,6 +32,7 @@ def results(tmp_path):
     for exp, rows in (("privileged", [("roach-cpu-s0", 0.8, 0.9, 0.85),
                                       ("roach-cpu-s1", 0.6, 0.8, 0.75)]),
                       ("pred_road_lane", [("roach-cpu-s0", 0.75, 0.85, 0.8)]),
+                      ("pred_route_frozen", [("roach-cpu-s0", 0.7, 0.9, 0.8)]),
                       ("tl_flag_measurement", [("tlflag-cpu-s0", 0.02, 0.1, 0.9)]),
                       ("gt_tl_binary", [("gt-tl-binary-cpu-s1", 0.65, 0.8, 0.8)]),
                       ("pred_tl_binary_frozen", [("gt-tl-binary-cpu-s1", 0.55, 0.7, 0.8)]),
@@ -76,6 +77,11 @@ def test_report_tables_exactly(results, capsys):
            "privileged 0.600, same seeds)." in text
     assert "classifier's channel, no fine-tuning: DS 0.550 against 0.650 with the " \
            "ground-truth channel (-0.100)." in text
+    # Table 4.5: the frozen route swap has its row, paired with roach-cpu-s0 (0.8)
+    assert ("| privileged agents with the predicted route (no fine-tuning; not in the thesis) "
+            "| - | - | - | 0.700 | 0.900 | 0.800 | 0.800 | roach-cpu-s0 |") in text
+    assert "route model's route, no fine-tuning: DS 0.700 against 0.800 with the privileged " \
+           "route, same seeds (-0.100)." in text
     # the autopilot is a reference row of its own, not part of any thesis table
     assert "| reference driver | autopilot | endless-cpu | 0 | 0.950 | 0.950 | 1.000 |" in text
     assert text.count("autopilot") == 1

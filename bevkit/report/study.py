@@ -43,6 +43,10 @@ EXPERIMENTS = {
                        ((0.018, 0.012), (0.027, 0.011), (0.858, 0.041)), ("4.4",)),
     "pred_route": ("predicted route (trained 2x longer)",
                    ((0.484, None), (0.574, None), (0.883, None)), ("4.5",)),
+    # not a thesis row: the privileged agents driven with the route model's route, no
+    # fine-tuning (Table 4.3's protocol applied to the route)
+    "pred_route_frozen": ("privileged agents with the predicted route (no fine-tuning; not in "
+                          "the thesis)", (None, None, None), ("4.5",)),
     "gt_tl_binary": ("ground-truth binary light channel",
                      ((0.747, 0.073), (0.908, 0.034), (0.791, 0.069)), ("4.6",)),
     "pred_tl_binary": ("predicted binary light channel",
@@ -225,6 +229,11 @@ def findings(iou4, iou2, drive) -> list[str]:
                 f" vs privileged {p:.3f}, same seeds"
             out.append(f"{claim}: {'reproduced' if good(d, p) else 'not reproduced'} (bevkit "
                        f"{d:.3f}{vs}).")
+    f, pf = paired("pred_route_frozen")
+    if f is not None and pf is not None:
+        out.append(f"Not in the thesis: the privileged agents driven with the route model's "
+                   f"route, no fine-tuning: DS {f:.3f} against {pf:.3f} with the privileged "
+                   f"route, same seeds ({f - pf:+.3f}).")
     f, pf = ds("pred_tl_binary_frozen"), ds("gt_tl_binary")
     if f is not None and pf is not None:
         out.append(f"Not in the thesis: the ground-truth-channel agents driven with the "
@@ -235,7 +244,8 @@ def findings(iou4, iou2, drive) -> list[str]:
 
 # experiments that drive the same agents as another one, on the same episodes: a swap of inputs
 # without retraining, so the per-episode differences are paired
-PAIRED = {"pred_road_lane": "privileged", "pred_tl_binary_frozen": "gt_tl_binary"}
+PAIRED = {"pred_road_lane": "privileged", "pred_route_frozen": "privileged",
+          "pred_tl_binary_frozen": "gt_tl_binary"}
 
 
 def paired_differences(drive: dict, exp: str, base: str) -> dict | None:
