@@ -10,7 +10,8 @@ step's time is printed and ``bevkit report`` assembles ``OUT/README.md``.
 
 Experiments (SPEC 14), by the folder their results go to under ``OUT/drive/``:
 ``privileged`` (frozen privileged agents), ``pred_road_lane`` (the same agents with SimpleBEV's
-roads and lanes, no fine-tuning), ``no_road_lane``, ``target_heatmap``, ``pred_route`` (one agent,
+roads and lanes, no fine-tuning), ``pred_route_frozen`` (the same agents with the route model's
+route, no fine-tuning; not a thesis row), ``no_road_lane``, ``target_heatmap``, ``pred_route`` (one agent,
 twice the PPO budget), ``gt_tl_binary``, ``pred_tl_binary`` and ``tl_flag_measurement`` (agents
 trained with that pipeline), and ``pred_tl_binary_frozen`` (the ``gt_tl_binary`` agents driven
 with the classifier's channel, no fine-tuning; not a thesis row).
@@ -130,6 +131,7 @@ def plan(c: StudyConfig) -> list[Step]:
     for agent, name in privileged:
         steps.append(drive("privileged", agent, "privileged", name, frozen_models))
         steps.append(drive("pred_road_lane", agent, "pred_road_lane", name, frozen_models))
+        steps.append(drive("pred_route_frozen", agent, "pred_route", name, frozen_models))
     for exp in c.experiments:
         seeds = c.seeds[:1] if exp == "pred_route" else c.seeds
         for s in seeds:

@@ -16,6 +16,9 @@ def test_cpu_plan_has_every_thesis_experiment():
     for s in (0, 1, 2):
         assert steps[f"train-roach-cpu-s{s}"].argv[-2:] == ["--minutes", "60.0"]
         assert f"drive-pred_road_lane-roach-cpu-s{s}" in steps
+        assert steps[f"drive-pred_route_frozen-roach-cpu-s{s}"].argv[:8] == [
+            "eval", "drive", "--agent", f"runs/study-cpu/roach-cpu-s{s}/agent", "--suite",
+            "endless-cpu", "--obs", "pred_route"]
     for exp in AGENT_EXPERIMENTS:
         assert any(n.startswith(f"drive-{exp}-") for n in steps), exp
     # the predicted-route agent: one seed, twice the budget (Table 4.5)
