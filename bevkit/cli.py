@@ -213,6 +213,7 @@ def cmd_train_supervised(args) -> int:
     elif args.train_command == "redlight":
         opts = {"data": args.data,      # to count the train split's positives
                 "cameras": _cameras(args.cameras), "calib_episodes": args.calib_episodes,
+                "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "out": args.out}        # a resume keeps the cameras the run records
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
@@ -389,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--calib-episodes", type=_non_negative(int),
                            help="train episodes held out to calibrate the decision threshold "
                                 "(default: the preset's, cpu 6; 0: the training frames)")
+            p.add_argument("--apply-calibrated-threshold", action="store_true",
+                           help="make the calibrated threshold the decision threshold of the "
+                                "closed loop (default: 0.5; the calibration is recorded either "
+                                "way; docs/perception.md)")
         p.add_argument("--steps", type=_positive(int),
                        help="optimiser steps (default: the preset's)")
         p.add_argument("--minutes", type=_non_negative(float),

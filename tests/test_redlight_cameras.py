@@ -130,20 +130,36 @@ def test_training_calibrates_on_held_out_train_episodes_and_eval_reports_both(
     ds = BevDataset(data, "train", preset="tiny", episodes=[0],
                     **T.RedLightTask("tiny", {"model": {}}).dataset_kwargs())
     y, s = T.score(model, ds, range(0, len(ds), T.CALIB_STRIDE))
-    assert rec["threshold"] == pytest.approx(rl.best_threshold(y, s))
+    assert cal["threshold"] == pytest.approx(rl.best_threshold(y, s))
+    # ... but the decision threshold stays 0.5 unless the run asks for the calibrated one
+    assert rec["threshold"] == 0.5 and cal["applied"] is False
     capsys.readouterr()
     _cli("eval", "redlight", "--ckpt", run2, "--data", data, "--json", "--threads", 1,
          "--out", tmp_path, "--examples", 2)
     res = json.loads(capsys.readouterr().out)
     assert res["threshold"] == 0.5 and res["styles"]["all"]["threshold"] == 0.5
     c = res["calibrated"]
-    assert c["threshold"] == pytest.approx(rec["threshold"])
-    assert c["styles"]["all"]["threshold"] == pytest.approx(rec["threshold"])
+    assert c["threshold"] == pytest.approx(cal["threshold"]) and c["applied"] is False
+    assert res["closed_loop_threshold"] == 0.5
+    assert c["styles"]["all"]["threshold"] == pytest.approx(cal["threshold"])
     assert c["styles"]["all"]["n"] == res["styles"]["all"]["n"] == 30
     md = (tmp_path / "redlight_val.md").read_text()
     assert "Threshold 0.50 (uncalibrated)" in md and "Calibrated threshold" in md
-    assert "max F1 on 15 frames of 1 held-out train episodes" in md
+    assert "max F1 on 15 frames of 1 held-out train episodes; not applied: the closed loop " \
+           "uses 0.50" in md
     assert "cam_front, cam_right" in md
+
+
+def test_apply_calibrated_threshold_makes_it_the_decision_threshold(data, tmp_path):
+    """`--apply-calibrated-threshold`: best.json's threshold (the closed loop's) becomes the
+    calibrated one, and train.json records the choice, so a resume keeps it."""
+    out = tmp_path / "applied"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 2, "--calib-episodes", 1, "--apply-calibrated-threshold")
+    rec = json.loads((out / "best.json").read_text())
+    assert rec["calibration"]["applied"] is True
+    assert rec["threshold"] == pytest.approx(rec["calibration"]["threshold"])
+    assert T.task_and_config("tiny", out=out)[0].apply_calibration is True
 
 
 # -------------------------------------------------------------------------------------------------
@@ -162,7 +178,7 @@ def test_committed_two_camera_checkpoint_loads_and_evaluates(data, tmp_path, cap
     assert res["frames"] == 6 and res["calibrated"]["threshold"] == threshold
     from bevkit.env import perception as P
     per = P.Perception(["redlight"], get_config("cpu"), {"redlight": str(ckpt)})
-    assert per.rig.names == ("cam_front", "cam_right") and per.rl_threshold == threshold
+    assert per.rig.names == ("cam_front", "cam_right") and per.rl_threshold == T.threshold_of(rec)
 
 
 def test_a_front_only_run_from_before_the_cameras_field_resumes_front_only(data, tmp_path):

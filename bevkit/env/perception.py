@@ -21,8 +21,8 @@ threads is left to the caller) and, per environment step:
    lane masks (sigmoid >= 0.5); the route model on ``(1, 2, S, S)`` road + lane masks and the
    next five target waypoints (ego frame, from GNSS + compass, ``world.next_targets(5)``); the
    red-light classifier on its cameras, ``(1, N, 3, H, W)`` in the checkpoint's camera order
-   ("affected by a red light" when the probability >= the checkpoint's calibrated threshold,
-   best.json ``threshold``; 0.5 for a checkpoint without one).
+   ("affected by a red light" when the probability >= the checkpoint's decision threshold,
+   best.json ``threshold``: 0.5 unless the run applied its calibrated one, `bevkit.train.redlight`).
 
 Only what the pipeline needs is computed, once per step (a cache per frame). Wall time per
 step is recorded per stage -- ``render`` (cameras + JPEG round trip + resize), ``simplebev``,
@@ -426,7 +426,7 @@ class Perception:
         return out
 
     def red_light(self) -> bool:
-        """The classifier's "affected by a red light" (probability >= its calibrated
+        """The classifier's "affected by a red light" (probability >= its checkpoint's decision
         threshold)."""
         if "red" not in self._frame:
             import torch

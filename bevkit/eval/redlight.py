@@ -2,8 +2,9 @@
 
 Scores every evaluated frame's cameras (those the checkpoint reads, at the model's input size;
 a checkpoint reading a camera the dataset lacks is refused), thresholds the probability at 0.5
-*and* at the checkpoint's calibrated threshold (best.json ``threshold``, chosen on train frames
-by `bevkit train redlight`; absent for older checkpoints) and reports for each, from
+*and* at the checkpoint's calibrated threshold (best.json ``calibration.threshold``, chosen on
+held-out train frames by `bevkit train redlight`; absent for older checkpoints) and reports for
+each, from
 scikit-learn (`bevkit.models.redlight.metrics`): accuracy,
 balanced accuracy, precision, recall, F1, AUROC and the confusion matrix ``[[tn, fp], [fn, tp]]``
 (rows true 0/1, columns predicted 0/1) -- overall and per light style of the episode's town:
@@ -14,8 +15,10 @@ Balanced accuracy is the mean of the recalls of both classes, so the red-light m
 as much as the majority.
 
 The JSON's top-level ``styles``, ``f1``, ``f1_near`` and ``f1_far`` are at 0.5 (as before);
-``calibrated`` holds the same at the calibrated threshold (None without one). AUROC does not
-depend on the threshold.
+``calibrated`` holds the same at the calibrated threshold (None without one) and whether the
+closed loop applies it (``applied``); ``closed_loop_threshold`` is the one it uses (best.json
+``threshold``, 0.5 unless the run was trained with ``--apply-calibrated-threshold``). AUROC does
+not depend on the threshold.
 
 Writes into ``--out`` (default: the run folder) ``redlight_<split>.json``, ``redlight_<split>.md``
 (one table per threshold) and ``redlight_<split>.png`` (the model's cameras side by side with
@@ -75,8 +78,10 @@ def table(result: dict) -> str:
         n_ep = len(c.get("episodes") or ())
         where = (f"frames of {n_ep} held-out train episodes" if c.get("held_out") else
                  "train frames seen in training")
+        use = ("used in the closed loop" if cal.get("applied", True) else
+               f"not applied: the closed loop uses {result.get('closed_loop_threshold', 0.5):.2f}")
         lines += ["", f"Calibrated threshold {cal['threshold']:.3f} (max F1 on {c.get('frames')} "
-                  f"{where}; used in the closed loop):", ""]
+                  f"{where}; {use}):", ""]
         lines += _style_rows(cal["styles"])
     else:
         lines += ["", "No calibrated threshold (the checkpoint predates calibration); the closed "
@@ -151,10 +156,13 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
                    progress=progress)
     per = per_style_metrics(y, s, styles)
     calibrated = None
-    if rec.get("threshold") is not None:
-        t = T.threshold_of(rec)
-        cal = per_style_metrics(y, s, styles, t)
-        calibrated = {"threshold": t, "calibration": rec.get("calibration"), "styles": cal,
+    calib = rec.get("calibration") or {}
+    t = calib.get("threshold", rec.get("threshold"))    # older records: only ``threshold``
+    if t is not None:
+        cal = per_style_metrics(y, s, styles, float(t))
+        calibrated = {"threshold": float(t), "calibration": rec.get("calibration"),
+                      "applied": bool(calib.get("applied", T.threshold_of(rec) == float(t))),
+                      "styles": cal,
                       "f1": cal["all"]["f1"], "f1_near": (cal["near"] or {}).get("f1"),
                       "f1_far": (cal["far"] or {}).get("f1")}
     balance = None
@@ -168,7 +176,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
                 balance = None
             break
     result = {"ckpt": str(folder), "data": str(data), "split": split, "frames": len(idx),
-              "frames_in_split": len(ds), "threshold": 0.5, "styles": per,
+              "frames_in_split": len(ds), "threshold": 0.5,
+              "closed_loop_threshold": T.threshold_of(rec), "styles": per,
               "f1": per["all"]["f1"], "f1_near": (per["near"] or {}).get("f1"),
               "f1_far": (per["far"] or {}).get("f1"), "calibrated": calibrated,
               "towns": {t: int(sum(1 for x in towns if x == t)) for t in sorted(set(towns))},

@@ -30,16 +30,22 @@ The draws use the rng the loop passes in, so a run is reproducible; the buffer i
 of ``last.pt``, so a resumed run refills it (not bit-identical to an uninterrupted one).
 ``shuffle_buffer=0`` turns it off. It runs in `augment`, i.e. only with augmentation on.
 
-Threshold calibration: after training, the best checkpoint's decision threshold is the one that
-maximises F1 (`redlight.best_threshold`, one threshold for every town: the model is never told
-the light style) on a calibration subset of the *train* split, never the val split: every
+Decision threshold: the closed loop (`bevkit.env.perception`) calls a frame red when the
+probability is at least best.json's ``threshold``, 0.5 by default: the operating point the loss
+sets (BCE with ``pos_weight``). After training the best checkpoint is also *calibrated*: the
+threshold that maximises F1 (`redlight.best_threshold`, one for every town: the model is never
+told the light style) on a calibration subset of the *train* split, never the val split: every
 ``CALIB_STRIDE``-th frame of ``calib_episodes`` train episodes held out of training (chosen
 round-robin over the towns so both light styles are in it; cpu 6 of the 54 train episodes).
 With ``calib_episodes=0`` (the tiny preset, whose datasets have one or two train episodes) it
 uses the train frames themselves, which the model has seen, so that threshold is optimistic.
-best.json records ``threshold`` and ``calibration``; `bevkit eval redlight` reports both 0.5
-and this threshold, and the closed loop (`bevkit.env.perception`) uses this one (0.5 for a
-checkpoint without it).
+best.json records it under ``calibration`` (``threshold``, F1 there and at 0.5, ``applied``);
+``apply_calibration=True`` (`bevkit train redlight --apply-calibrated-threshold`) makes it the
+decision threshold. It is not applied by default because with a calibration set of 6 episodes
+one hard stop decides it: three cpu runs calibrated to 0.120, 0.054 and 0.009 (one stop in
+dense fog, which the model scores near 0) and each time cost val F1 against 0.5 (session 7:
+0.664 against 0.974; `reports/cpu/redlight/README.md`). `bevkit eval redlight` reports both.
+Checkpoints from before this choice recorded the calibrated value as ``threshold`` and keep it.
 
 Class balance: red-light frames are a minority (about 13 % of the cpu dataset). When the
 dataset folder is known (``data=...``, which ``bevkit train redlight`` passes), the positives
@@ -220,6 +226,7 @@ class RedLightTask(Task):
         self.balance: dict | None = None
         self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
         self.calib_episodes = int(options.get("calib_episodes") or 0)
+        self.apply_calibration = bool(options.get("apply_calibration"))
         self.held_out: list[int] = []
 
     def canonical_model_config(self, d: dict) -> dict:
@@ -264,14 +271,17 @@ class RedLightTask(Task):
         cal = {"split": "train", "stride": CALIB_STRIDE, "frames": len(idx),
                "positives": int(y.sum()), "held_out": bool(self.held_out),
                "episodes": self.held_out or "all (seen in training)", "threshold": t,
-               "f1": rl.metrics(y, s, t)["f1"], "f1_at_0.5": rl.metrics(y, s, 0.5)["f1"]}
-        rec.update(threshold=t, calibration=cal)
+               "f1": rl.metrics(y, s, t)["f1"], "f1_at_0.5": rl.metrics(y, s, 0.5)["f1"],
+               "applied": self.apply_calibration}
+        rec.update(threshold=t if self.apply_calibration else 0.5, calibration=cal)
         tmp = out / "best.json.tmp"              # atomic, as the loop writes it
         tmp.write_text(json.dumps(rec, indent=2, sort_keys=True, default=float))
         tmp.replace(out / "best.json")
         print(f"redlight: calibrated threshold {t:.3f} on {len(idx)} train frames "
               f"({cal['positives']} red-light): F1 {cal['f1']:.3f} (at 0.5: "
-              f"{cal['f1_at_0.5']:.3f})", flush=True)
+              f"{cal['f1_at_0.5']:.3f}); decision threshold {rec['threshold']:.3f}"
+              f"{'' if self.apply_calibration else ' (--apply-calibrated-threshold applies it)'}",
+              flush=True)
 
     def dataset_kwargs(self) -> dict:
         return {"fields": ("cameras", "red_light"), "cameras": self.cfg.cameras,
@@ -372,15 +382,18 @@ def recorded_choices(out) -> dict:
         return {}
     opts = (run.get("train") or {}).get("options") or {}
     return {"cameras": list((run.get("model_config") or {}).get("cameras") or ["cam_front"]),
-            "calib_episodes": int(opts.get("calib_episodes") or 0)}
+            "calib_episodes": int(opts.get("calib_episodes") or 0),
+            "apply_calibration": bool(opts.get("apply_calibration"))}
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
-                    cameras=None, calib_episodes=None, out=None, **changes):
+                    cameras=None, calib_episodes=None, apply_calibration=None, out=None,
+                    **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives.
-    ``cameras`` and ``calib_episodes`` default to what the run folder ``out`` records when it
-    holds a run (so a resume keeps them), else to the preset's."""
+    ``cameras``, ``calib_episodes`` and ``apply_calibration`` default to what the run folder
+    ``out`` records when it holds a run (so a resume keeps them), else to the preset's (the
+    calibrated threshold is not applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     rec = recorded_choices(out)
@@ -390,11 +403,13 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
         model["cameras"] = list(cameras)
     if calib_episodes is None:
         calib_episodes = rec.get("calib_episodes", CALIB_EPISODES[preset])
+    if apply_calibration is None:
+        apply_calibration = rec.get("apply_calibration", False)
     opts = {"data": None if data is None else str(data), "model": model,
             "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer),
-            "calib_episodes": int(calib_episodes)}
+            "calib_episodes": int(calib_episodes), "apply_calibration": bool(apply_calibration)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
