@@ -241,3 +241,38 @@ def test_cameras_the_dataset_or_rig_lacks_are_refused(data, run2, tmp_path, caps
     (bad / "best.json").write_text(json.dumps(rec))
     with pytest.raises(BevkitError, match=r"reads the camera\(s\) \['cam_rear'\]"):
         P.check_model("redlight", bad, get_config("tiny"), "pred_tl_binary")
+
+
+# -------------------------------------------------------------------------------------------------
+# tools/redlight_errors.py (the diagnosis behind reports/cpu/redlight)
+# -------------------------------------------------------------------------------------------------
+def _errors_tool():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("redlight_errors",
+                                                  REPO / "tools" / "redlight_errors.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_label_context_names_each_frame_by_its_place_in_the_label_sequence():
+    tool = _errors_tool()
+    red = np.array([0] * 12 + [1] * 14 + [0] * 12, bool)
+    speed = np.where(np.arange(38) < 20, 3.0, 0.0)          # standing from frame 20 on
+    ctx = tool.label_context(red, speed)
+    assert list(ctx[:2]) == ["moving"] * 2 and list(ctx[2:12]) == ["before"] * 10
+    assert list(ctx[12:22]) == ["onset"] * 10
+    assert list(ctx[22:26]) == ["stopped"] * 4                # red, standing, past the onset
+    assert list(ctx[26:36]) == ["after"] * 10 and list(ctx[36:]) == ["stopped"] * 2
+
+
+def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, capsys):
+    tool = _errors_tool()
+    out = tool.main(["--ckpt", str(run2), "--data", str(data), "--calibration", "--json"])
+    assert out["split"] == "train" and out["frames"] == 30           # episode 0 only
+    (ep,) = out["episodes"]
+    assert ep["episode"] == 0 and ep["town"] == "Town01" and ep["frames"] == 30
+    assert out["threshold"] == 0.5                                    # the decision threshold
+    n = sum(v["frames"] for st in out["styles"].values() for v in st.values())
+    errors = sum(v["errors"] for st in out["styles"].values() for v in st.values())
+    assert n == 30 and errors == ep["errors"]

@@ -2,6 +2,7 @@
 split by the frame's place in its episode's red-light label sequence and by the ego's speed.
 
     python tools/redlight_errors.py --ckpt checkpoints/redlight-cpu --data datasets/cpu [--json]
+    python tools/redlight_errors.py --calibration     # the checkpoint's held-out calibration episodes
 
 Each val frame gets a context from its episode's label sequence (read with plain pyarrow):
 - positives: ``onset`` (the first 10 frames, 1 s, of a red-light stretch), ``stopped`` (later
@@ -9,8 +10,11 @@ Each val frame gets a context from its episode's label sequence (read with plain
 - negatives: ``before`` (within 10 frames before a stretch starts: approaching the zone),
   ``after`` (within 10 frames after one ends: the light turned green or the ego left the zone),
   ``stopped`` (elsewhere, speed < 0.5 m/s), ``moving`` (the rest).
-Errors at the threshold the closed loop uses (the checkpoint's calibrated one, or
-``--threshold``) are counted per context. Errors bunched at ``onset``/``before`` are the label's
+Errors at the threshold the closed loop uses (the checkpoint's decision threshold, or
+``--threshold``) are counted per context, and per episode (town, weather, red-light frames,
+errors, F1, the mean score of its red-light frames: one stop the model cannot see, in fog or
+at night, shows there as a low mean). ``--episodes`` or ``--calibration`` (the train episodes
+the checkpoint's threshold calibration held out) narrow the split to some episodes. Errors bunched at ``onset``/``before`` are the label's
 8 m boundary, which an image shows only as a small change of scale; ``stopped`` misses are lamps
 out of view at the line.
 """
@@ -53,6 +57,7 @@ def main(argv=None) -> dict:
     import torch
     from bevkit.data.dataset import BevDataset, read_meta
     from bevkit.eval.redlight import light_style
+    from bevkit.models import redlight as rl
     from bevkit.train import redlight as T
     from bevkit.train.supervised import read_record
 
@@ -60,17 +65,26 @@ def main(argv=None) -> dict:
     ap.add_argument("--ckpt", default="checkpoints/redlight-cpu")
     ap.add_argument("--data", default="datasets/cpu")
     ap.add_argument("--split", default="val")
+    ap.add_argument("--episodes", help="comma-separated episode ids of the split (default: all)")
+    ap.add_argument("--calibration", action="store_true",
+                    help="the train episodes the checkpoint's threshold calibration held out")
     ap.add_argument("--threshold", type=float, default=None,
-                    help="decision threshold (default: the checkpoint's calibrated one)")
+                    help="decision threshold (default: the checkpoint's)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     folder, _ = read_record(a.ckpt, "redlight")
     model, rec = T.load(folder, read_meta(Path(a.data)))
     cfg = model.cfg
+    episodes = [int(e) for e in a.episodes.split(",")] if a.episodes else None
+    if a.calibration:
+        held = (rec.get("calibration") or {}).get("episodes")
+        if not isinstance(held, list):
+            raise SystemExit(f"{folder}: its calibration held out no episodes ({held!r})")
+        a.split, episodes = "train", held
     ds = BevDataset(a.data, a.split, preset=rec["preset"], fields=("cameras", "red_light"),
                     cameras=cfg.cameras, camera_size=(cfg.image_width, cfg.image_height),
-                    fast_decode=True)
+                    fast_decode=True, episodes=episodes)
     idx = np.arange(len(ds))
     y, s = T.score(model, ds, idx, 16, "cpu", desc="score", progress=True)
     thr = T.threshold_of(rec) if a.threshold is None else a.threshold
@@ -86,17 +100,34 @@ def main(argv=None) -> dict:
         ctx_of[int(ep)] = label_context(cols["red_light"][m], cols["speed"][m])
     style_of = {t: light_style(t) for t in set(ds.ep_town)}
     rows = {"near": {}, "far": {}}         # style -> "red CONTEXT" -> [frames, errors]
+    ep_of = np.empty(len(idx), int)
     for i in idx:
         e, f = ds.locate(int(i))
+        ep_of[i] = int(ds.ep_id[e])
         label = bool(y[i])
-        key = ("red " if label else "not red ") + ctx_of[int(ds.ep_id[e])][f]
+        key = ("red " if label else "not red ") + ctx_of[ep_of[i]][f]
         r = rows[style_of[ds.ep_town[e]]].setdefault(key, [0, 0])
         r[0] += 1
         r[1] += int(bool(s[i] >= thr) != label)
-    out = {"ckpt": str(a.ckpt), "threshold": thr, "frames": int(len(idx)),
+    eps = pads.dataset(Path(a.data) / "episodes.parquet", format="parquet").to_table(
+        columns=["episode_id", "town", "weather_start"]).to_pylist()
+    per_episode = []
+    for ep in eps:
+        m = ep_of == ep["episode_id"]
+        if not m.any():
+            continue
+        pos = y[m] > 0
+        per_episode.append({
+            "episode": ep["episode_id"], "town": ep["town"],
+            "weather": json.loads(ep["weather_start"]).get("name"), "frames": int(m.sum()),
+            "red_frames": int(pos.sum()), "errors": int(((s[m] >= thr) != pos).sum()),
+            "f1": round(rl.metrics(y[m], s[m], thr)["f1"], 3) if pos.any() else None,
+            "mean_score_red": round(float(s[m][pos].mean()), 3) if pos.any() else None})
+    out = {"ckpt": str(a.ckpt), "threshold": thr, "split": a.split, "frames": int(len(idx)),
            "styles": {style: {k: {"frames": n, "errors": err, "error_rate": round(err / n, 3)}
                               for k, (n, err) in sorted(r.items())}
-                      for style, r in rows.items()}}
+                      for style, r in rows.items()},
+           "episodes": per_episode}
     if a.json:
         print(json.dumps(out, indent=1))
     else:
@@ -106,6 +137,13 @@ def main(argv=None) -> dict:
                   "|---|---|---|---|")
             for k, v in by_context.items():
                 print(f"| {k} | {v['frames']} | {v['errors']} | {v['error_rate']:.3f} |")
+        print("\n| episode | town | weather | frames | red-light frames | errors | F1 | mean "
+              "score, red frames |\n|---|---|---|---|---|---|---|---|")
+        for r in per_episode:
+            f = (lambda v: "-" if v is None else f"{v:.3f}")
+            print(f"| {r['episode']} | {r['town']} | {r['weather']} | {r['frames']} | "
+                  f"{r['red_frames']} | {r['errors']} | {f(r['f1'])} | "
+                  f"{f(r['mean_score_red'])} |")
     return out
 
 
