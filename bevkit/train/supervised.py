@@ -279,6 +279,9 @@ def setup_distributed(device: str | None) -> torch.device:
 
 def _teardown():
     if is_distributed():
+        # all ranks leave together: gloo aborted a rank at exit ("terminate called without an
+        # active exception") when its peer had already torn the group down
+        torch.distributed.barrier()
         torch.distributed.destroy_process_group()
 
 
