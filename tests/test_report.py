@@ -8,7 +8,7 @@ import pytest
 
 from bevkit import BevkitError
 from bevkit.cli import main
-from bevkit.report.study import mean_std, write_report
+from bevkit.report.study import findings, mean_std, same_agents_ds, write_report
 
 
 def _iou(classes: dict, frames=100):
@@ -154,3 +154,17 @@ def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
     text = write_report(root)
     assert ("| predicted roads and lanes (no fine-tuning) | privileged expert | 4 | "
             f"{m:+.3f} +- {sd / 2:.3f} | roach-cpu-s0 +0.025, roach-cpu-s1 -0.100 |") in text
+
+
+def test_a_frozen_swap_is_compared_with_the_agents_it_drives():
+    """gt_tl_binary has two seeds, the frozen swap only seed 0: its baseline is seed 0's DS,
+    not the two seeds' mean."""
+    drive = {"gt_tl_binary": [_drive("gt-tl-binary-cpu-s0", 0.68, 1.1, 0.6),
+                              _drive("gt-tl-binary-cpu-s1", 0.83, 1.0, 0.8)],
+             "pred_tl_binary_frozen": [_drive("gt-tl-binary-cpu-s0", 0.54, 1.1, 0.5)]}
+    assert same_agents_ds(drive, "pred_tl_binary_frozen", "gt_tl_binary") == \
+        pytest.approx((0.54, 0.68))
+    lines = findings(None, None, drive)
+    assert any("classifier's channel, no fine-tuning: DS 0.540 against 0.680 with the "
+               "ground-truth channel (-0.140)." in line for line in lines)
+    assert same_agents_ds(drive, "pred_route_frozen", "privileged") == (None, None)

@@ -229,17 +229,28 @@ def findings(iou4, iou2, drive) -> list[str]:
                 f" vs privileged {p:.3f}, same seeds"
             out.append(f"{claim}: {'reproduced' if good(d, p) else 'not reproduced'} (bevkit "
                        f"{d:.3f}{vs}).")
-    f, pf = paired("pred_route_frozen")
-    if f is not None and pf is not None:
-        out.append(f"Not in the thesis: the privileged agents driven with the route model's "
-                   f"route, no fine-tuning: DS {f:.3f} against {pf:.3f} with the privileged "
-                   f"route, same seeds ({f - pf:+.3f}).")
-    f, pf = ds("pred_tl_binary_frozen"), ds("gt_tl_binary")
-    if f is not None and pf is not None:
-        out.append(f"Not in the thesis: the ground-truth-channel agents driven with the "
-                   f"classifier's channel, no fine-tuning: DS {f:.3f} against {pf:.3f} with the "
-                   f"ground-truth channel ({f - pf:+.3f}).")
+    # the frozen swaps (PAIRED), each against the very agents it drives, on their own inputs
+    for exp, swap, own in (
+            ("pred_route_frozen", "the privileged agents driven with the route model's route",
+             "the privileged route, same seeds"),
+            ("pred_tl_binary_frozen", "the ground-truth-channel agents driven with the "
+             "classifier's channel", "the ground-truth channel")):
+        f, pf = same_agents_ds(drive, exp, PAIRED[exp])
+        if f is not None:
+            out.append(f"Not in the thesis: {swap}, no fine-tuning: DS {f:.3f} against "
+                       f"{pf:.3f} with {own} ({f - pf:+.3f}).")
     return out
+
+
+def same_agents_ds(drive: dict, exp: str, base: str) -> tuple[float | None, float | None]:
+    """Mean DS of ``exp`` and of ``base`` over the agents both drove: a frozen swap's own
+    baseline (the mean over all of ``base``'s agents would mix in agents never swapped)."""
+    a = {r.get("agent"): r["mean"]["DS"] for r in drive.get(exp, [])}
+    b = {r.get("agent"): r["mean"]["DS"] for r in drive.get(base, [])}
+    both = sorted(set(a) & set(b))
+    if not both:
+        return None, None
+    return mean_std([a[k] for k in both])[0], mean_std([b[k] for k in both])[0]
 
 
 # experiments that drive the same agents as another one, on the same episodes: a swap of inputs
@@ -374,4 +385,4 @@ def write_report(root: Path, preset: str = "cpu") -> str:
 
 
 __all__ = ["EXPERIMENTS", "PAIRED", "THESIS_41", "THESIS_42", "drive_results", "findings",
-           "mean_std", "paired_differences", "write_report"]
+           "mean_std", "paired_differences", "same_agents_ds", "write_report"]
