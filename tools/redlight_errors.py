@@ -14,9 +14,9 @@ Errors at the threshold the closed loop uses (the checkpoint's decision threshol
 ``--threshold``) are counted per context, and per episode (town, weather, red-light frames,
 errors, F1, the mean score of its red-light frames: one stop the model cannot see, in fog or
 at night, shows there as a low mean). ``--episodes`` or ``--calibration`` (the train episodes
-the checkpoint's threshold calibration held out) narrow the split to some episodes. Errors bunched at ``onset``/``before`` are the label's
-8 m boundary, which an image shows only as a small change of scale; ``stopped`` misses are lamps
-out of view at the line.
+the checkpoint's threshold calibration held out) narrow the split to some episodes. Errors
+bunched at ``onset``/``before`` are the label's 8 m boundary, which an image shows only as a
+small change of scale; ``stopped`` misses are lamps out of view at the line.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def label_context(red: np.ndarray, speed: np.ndarray) -> np.ndarray:
 
 def main(argv=None) -> dict:
     import torch
-    from bevkit.data.dataset import BevDataset, read_meta
+    from bevkit.data.dataset import BevDataset, read_episodes, read_meta
     from bevkit.eval.redlight import light_style
     from bevkit.models import redlight as rl
     from bevkit.train import redlight as T
@@ -109,8 +109,7 @@ def main(argv=None) -> dict:
         r = rows[style_of[ds.ep_town[e]]].setdefault(key, [0, 0])
         r[0] += 1
         r[1] += int(bool(s[i] >= thr) != label)
-    eps = pads.dataset(Path(a.data) / "episodes.parquet", format="parquet").to_table(
-        columns=["episode_id", "town", "weather_start"]).to_pylist()
+    eps = read_episodes(Path(a.data)).select(["episode_id", "town", "weather_start"]).to_pylist()
     per_episode = []
     for ep in eps:
         m = ep_of == ep["episode_id"]
@@ -139,8 +138,8 @@ def main(argv=None) -> dict:
                 print(f"| {k} | {v['frames']} | {v['errors']} | {v['error_rate']:.3f} |")
         print("\n| episode | town | weather | frames | red-light frames | errors | F1 | mean "
               "score, red frames |\n|---|---|---|---|---|---|---|---|")
+        f = (lambda v: "-" if v is None else f"{v:.3f}")
         for r in per_episode:
-            f = (lambda v: "-" if v is None else f"{v:.3f}")
             print(f"| {r['episode']} | {r['town']} | {r['weather']} | {r['frames']} | "
                   f"{r['red_frames']} | {r['errors']} | {f(r['f1'])} | "
                   f"{f(r['mean_score_red'])} |")
