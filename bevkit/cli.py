@@ -212,7 +212,8 @@ def cmd_train_supervised(args) -> int:
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
     elif args.train_command == "redlight":
         opts = {"data": args.data,      # to count the train split's positives
-                "cameras": _cameras(args.cameras), "calib_episodes": args.calib_episodes,
+                "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
+                "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "out": args.out}        # a resume keeps the cameras the run records
     task, cfg = module.task_and_config(
@@ -238,6 +239,26 @@ def _name_list(text, option: str, what: str, example: str):
 
 def _cameras(text):
     return _name_list(text, "--cameras", "camera", "cam_front,cam_right")
+
+
+def _crops(items):
+    """``--crop`` values -> [[camera, x0, y0, w, h], ...]; ``none`` -> []; absent -> None."""
+    if not items:
+        return None
+    if [i.strip().lower() for i in items] == ["none"]:
+        return []
+    out = []
+    for item in items:
+        cam, _, box = item.partition(":")
+        try:
+            vals = [float(v) for v in box.split(",")]
+        except ValueError:
+            vals = []
+        if not cam.strip() or len(vals) != 4:
+            raise BevkitError(f"--crop '{item}': give CAM:X0,Y0,W,H in fractions of the image "
+                              "(e.g. cam_front:0.375,0.125,0.5,0.5), or 'none'")
+        out.append([cam.strip(), *vals])
+    return out
 
 
 def _classes(text):
@@ -387,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--cameras", metavar="CAM,CAM",
                            help="dataset cameras to read (default: the preset's; cpu "
                                 "cam_front,cam_right, paper cam_front; a resume keeps the run's)")
+            p.add_argument("--crop", action="append", metavar="CAM:X0,Y0,W,H",
+                           help="a full-resolution view cut from a camera, in fractions of the "
+                                "image, repeatable; 'none' for none (default: the preset's, cpu "
+                                "the far-side light box of cam_front; a resume keeps the run's)")
             p.add_argument("--calib-episodes", type=_non_negative(int),
                            help="train episodes held out to calibrate the decision threshold "
                                 "(default: the preset's, cpu 6; 0: the training frames)")

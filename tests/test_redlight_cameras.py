@@ -276,3 +276,87 @@ def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, cap
     n = sum(v["frames"] for st in out["styles"].values() for v in st.values())
     errors = sum(v["errors"] for st in out["styles"].values() for v in st.values())
     assert n == 30 and errors == ep["errors"]
+
+
+# -------------------------------------------------------------------------------------------------
+# full-resolution crops (the cpu preset's far-side light box)
+# -------------------------------------------------------------------------------------------------
+def test_a_crop_is_the_recorded_pixels_of_its_box_at_one_to_one():
+    torch.manual_seed(0)
+    cfg = rl.preset_config("cpu")
+    assert cfg.crops == (rl.FAR_LIGHT_CROP,) and cfg.n_views == 3
+    assert cfg.camera_size == (320, 160)           # the recorded size: the crop needs it
+    assert rl.preset_config("cpu", crops=()).camera_size == (160, 80)
+    model = rl.RedLightClassifier(cfg).eval()
+    x = torch.rand(2, 2, 3, 160, 320)
+    views = model.preprocess(x).view(2, 3, 3, 80, 160)
+    # the box (0.375, 0.125, 0.5, 0.5) of 320x160 is x 120-280, y 20-100: exactly 160x80
+    assert torch.equal(views[:, 2], (x[:, 0, :, 20:100, 120:280] - model.mean) / model.std)
+    whole = torch.nn.functional.interpolate(x[:, 1], size=(80, 160), mode="bilinear",
+                                            align_corners=False, antialias=True)
+    assert torch.allclose(views[:, 1], (whole - model.mean) / model.std)
+    # the head reads one more view's features; the backbone is shared
+    no_crop = rl.RedLightClassifier(rl.preset_config("cpu", crops=()))
+    assert rl.n_params(model) - rl.n_params(no_crop) == model.net.get_classifier().in_features // 3
+    with torch.no_grad():
+        out = model(x)
+        inside = x.clone()
+        inside[:, 0, :, 40:60, 200:220] = 1.0       # only inside the box, front camera
+        assert out.shape == (2,) and not torch.allclose(model(inside), out)
+    spec = rl.model_spec(cfg)
+    assert spec["crops"] == [list(rl.FAR_LIGHT_CROP)]
+    assert rl.RedLightConfig.from_dict(cfg.to_dict()) == cfg      # JSON round trip
+
+
+def test_bad_crops_are_refused_clearly():
+    with pytest.raises(BevkitError, match="cuts 'cam_left', which the model does not read"):
+        rl.RedLightConfig(cameras=("cam_front",), crops=(("cam_left", 0, 0, 0.5, 0.5),))
+    with pytest.raises(BevkitError, match="must lie inside it"):
+        rl.RedLightConfig(cameras=("cam_front",), crops=(("cam_front", 0.75, 0, 0.5, 0.5),))
+    with pytest.raises(BevkitError, match=r"\(camera, x0, y0, w, h\)"):
+        rl.RedLightConfig(cameras=("cam_front",), crops=(("cam_front", 0.5),))
+    from bevkit.cli import _crops
+    assert _crops(None) is None and _crops(["none"]) == []
+    assert _crops(["cam_front:0.375,0.125,0.5,0.5"]) == [["cam_front", 0.375, 0.125, 0.5, 0.5]]
+    for bad in ("cam_front", "cam_front:0.1,0.2,0.3", ":0.1,0.2,0.3,0.4", "cam_front:a,b,c,d"):
+        with pytest.raises(BevkitError, match="CAM:X0,Y0,W,H"):
+            _crops([bad])
+
+
+def test_a_crop_run_trains_records_its_box_and_gets_full_resolution_in_the_loop(data, tmp_path,
+                                                                               capsys):
+    out = tmp_path / "crop"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 4, "--calib-episodes", 0,
+         "--crop", "cam_front:0.375,0.125,0.5,0.5")
+    rec = json.loads((out / "best.json").read_text())
+    assert rec["model_config"]["crops"] == [["cam_front", 0.375, 0.125, 0.5, 0.5]]
+    assert rec["model_spec"]["crops"] == rec["model_config"]["crops"]
+    model, _ = T.load(out)
+    assert model.cfg.n_views == 3
+    # a resume keeps the box; asking for none in that folder is refused
+    task, _ = T.task_and_config("tiny", out=out)
+    assert task.cfg.crops == model.cfg.crops
+    capsys.readouterr()
+    assert main(["train", "redlight", "--data", str(data), "--preset", "tiny", "--out",
+                 str(out), "--quiet", "--threads", "1", "--steps", "6", "--crop", "none"]) == 2
+    assert "model_config" in capsys.readouterr().err
+    # the closed loop decodes the cameras at the recorded size for it
+    from bevkit.env import perception as P
+    per = P.Perception(["redlight"], get_config("tiny"), {"redlight": str(out)})
+    rng = np.random.default_rng(0)
+    per._frame = {"jpeg": {c: P.encode_camera(rng.integers(0, 255, (160, 320, 3), np.uint8))
+                           for c in ("cam_left", "cam_front", "cam_right")}}
+    assert per.camera_images("redlight").shape == (2, 3, 160, 320)
+    per.red_light()
+    assert 0.0 <= per._frame["red_p"] <= 1.0
+    # a record whose spec and config disagree on the box is refused
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    rec["model_spec"]["crops"] = []
+    (bad / "best.json").write_text(json.dumps(rec))
+    with pytest.raises(BevkitError, match="mismatch in 'crops'"):
+        T.load(bad)
+    # eval reads the recorded size too
+    assert main(["eval", "redlight", "--ckpt", str(out), "--data", str(data), "--threads", "1",
+                 "--out", str(tmp_path / "ev")]) == 0

@@ -241,3 +241,30 @@ def test_near_side_lamps_seen_from_the_stop_line(name):
             where = f"{name} light {li}, {before_m:.1f} m before the line"
             assert red_r >= 100 and green_r == 0, f"{where}: red not seen ({red_r} px)"
             assert green_g >= 100 and red_g == 0, f"{where}: green not seen ({green_g} px)"
+
+
+@pytest.mark.parametrize("name", ["Town03", "Town04", "Town05", "Town06"])
+def test_far_side_lamp_lies_in_the_red_light_crop(name):
+    """The cpu red-light classifier's full-resolution crop (`FAR_LIGHT_CROP`) holds the ego's
+    own far-side lamp from anywhere in the stop zone (the centre 0-8 m before the line): every
+    red lamp pixel of the front camera falls inside the box, and there are at least 6 of them
+    (3-4 px wide at 320x160, about 1.5 px in the 160x80 whole-image view)."""
+    from bevkit.models.redlight import FAR_LIGHT_CROP
+    cam, x0, y0, w, h = FAR_LIGHT_CROP
+    town = get_town(name)
+    r = CameraRenderer(town)
+    H, W = r.rig[cam].height, r.rig[cam].width
+    c0, r0, c1, r1 = round(x0 * W), round(y0 * H), round((x0 + w) * W), round((y0 + h) * H)
+    for li in range(0, len(town.lights), 3):
+        for before_m in (0.0, 2.0, 4.0, 6.0, 8.0):
+            xy, yaw, _ = ego_at_light(town, li, before_m)
+            snap = empty_snapshot(xy, yaw, len(town.lights))
+            snap.light_state = np.full(len(town.lights), 1)        # the others yellow
+            snap.light_state[li] = 2
+            red, _ = _lamp_pixels(r.render(snap, preset("noon"))[cam])
+            ys, xs = np.nonzero(red)
+            where = f"{name} light {li}, {before_m:.1f} m before the line"
+            assert xs.size >= 6, f"{where}: {xs.size} red px in {cam}"
+            assert c0 <= xs.min() and xs.max() < c1 and r0 <= ys.min() and ys.max() < r1, \
+                f"{where}: red px x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()} outside " \
+                f"the crop x {c0}-{c1}, y {r0}-{r1}"

@@ -83,7 +83,7 @@ def main(argv=None) -> dict:
             raise SystemExit(f"{folder}: its calibration held out no episodes ({held!r})")
         a.split, episodes = "train", held
     ds = BevDataset(a.data, a.split, preset=rec["preset"], fields=("cameras", "red_light"),
-                    cameras=cfg.cameras, camera_size=(cfg.image_width, cfg.image_height),
+                    cameras=cfg.cameras, camera_size=cfg.camera_size,
                     fast_decode=True, episodes=episodes)
     idx = np.arange(len(ds))
     y, s = T.score(model, ds, idx, 16, "cpu", desc="score", progress=True)

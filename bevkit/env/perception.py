@@ -313,7 +313,7 @@ class Perception:
             from bevkit.train.redlight import threshold_of
             rec = self.records["redlight"]
             cfg_rl = self.models["redlight"].cfg        # the checkpoint decides its cameras
-            self.sizes["redlight"] = (cfg_rl.image_width, cfg_rl.image_height)
+            self.sizes["redlight"] = cfg_rl.camera_size   # recorded size when it crops
             self.rl_cameras = cfg_rl.cameras
             self.rl_threshold = threshold_of(rec)
             missing = [c for c in self.rl_cameras if c not in rig.names]

@@ -144,7 +144,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     model, rec = T.load(folder, meta, device=device)
     cfg = model.cfg
     ds = BevDataset(data, split, preset=rec["preset"], fields=("cameras", "red_light"),
-                    cameras=cfg.cameras, camera_size=(cfg.image_width, cfg.image_height),
+                    cameras=cfg.cameras, camera_size=cfg.camera_size,
                     fast_decode=True)
     if len(ds) == 0:
         raise BevkitError(f"{data}: the {split} split is empty")

@@ -27,6 +27,13 @@ Presets (input H x W):
   backbone family of the cpu SimpleBEV.
 * ``tiny``: ``mobilenetv3_small_050`` at 32 x 64, the smallest.
 
+Crops (``crops``, the cpu preset since session 8): extra views cut from a camera at the recorded
+320x160, ``(camera, x0, y0, w, h)`` in fractions of the image, each resized to the model input
+and fed through the same backbone; their features follow the cameras' in the head. The cpu box
+(`FAR_LIGHT_CROP`) holds the ego's own far-side light at 1:1, which the 160x80 whole-camera view
+shrinks to about 1.5 px. A model with crops takes its cameras at the recorded size
+(``RedLightConfig.camera_size``) and resizes the whole views itself.
+
 Cameras: ``paper`` reads ``cam_front`` (the thesis' input); ``cpu`` and ``tiny`` read
 ``cam_front`` and ``cam_right``, which ``--cameras cam_front,cam_right`` selects at any preset: a
 near-side light stands beside the stop line, so when the ego is in the stop zone its light is
@@ -77,6 +84,9 @@ class RedLightConfig:
     drop_rate: float = 0.0            # dropout before the head (timm ``drop_rate``)
     # dataset cameras read, in this order; checkpoints written before this field are front-only
     cameras: tuple[str, ...] = ("cam_front",)
+    # extra views cut from the recorded (full-resolution) images: (camera, x0, y0, w, h) as
+    # fractions of the image, each resized to image_height x image_width (none before session 8)
+    crops: tuple[tuple[str, float, float, float, float], ...] = ()
 
     def __post_init__(self):
         if isinstance(self.cameras, str):
@@ -92,6 +102,7 @@ class RedLightConfig:
                 raise BevkitError(f"RedLightConfig.{key} must be an integer >= 16, got {v!r}")
         if not 0.0 <= self.drop_rate < 1.0:
             raise BevkitError(f"RedLightConfig.drop_rate must be in [0, 1), got {self.drop_rate}")
+        self.crops = tuple(_crop(c, self.cameras) for c in self.crops)
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -102,8 +113,23 @@ class RedLightConfig:
     def n_cameras(self) -> int:
         return len(self.cameras)
 
+    @property
+    def n_views(self) -> int:
+        """Images per frame the backbone sees: every camera whole, then every crop."""
+        return len(self.cameras) + len(self.crops)
+
+    @property
+    def camera_size(self) -> tuple[int, int]:
+        """(W, H) at which the cameras are fed to the model: the recorded size when a crop
+        needs the full resolution, else the model input (the reader resamples once)."""
+        if self.crops:
+            from bevkit.data.schema import CAMERA_SHAPE
+            return (CAMERA_SHAPE[1], CAMERA_SHAPE[0])
+        return (self.image_width, self.image_height)
+
     def to_dict(self) -> dict:
-        return {**asdict(self), "cameras": list(self.cameras)}
+        return {**asdict(self), "cameras": list(self.cameras),
+                "crops": [list(c) for c in self.crops]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "RedLightConfig":
@@ -111,6 +137,25 @@ class RedLightConfig:
         if unknown:
             raise BevkitError(f"unknown RedLightConfig fields: {sorted(unknown)}")
         return cls(**d)
+
+
+def _crop(c, cameras) -> tuple[str, float, float, float, float]:
+    """A valid crop tuple (camera, x0, y0, w, h), or a clear error."""
+    try:
+        cam, x0, y0, w, h = c
+        x0, y0, w, h = (float(v) for v in (x0, y0, w, h))
+    except (TypeError, ValueError):
+        raise BevkitError(f"RedLightConfig.crops entries are (camera, x0, y0, w, h), got "
+                          f"{c!r}") from None
+    if cam not in cameras:
+        raise BevkitError(f"a red-light crop cuts {cam!r}, which the model does not read (its "
+                          f"cameras: {list(cameras)}); add the camera or drop the crop "
+                          "(`--crop none`)")
+    if not (0 <= x0 < 1 and 0 <= y0 < 1 and 0 < w and 0 < h and x0 + w <= 1 + 1e-9
+            and y0 + h <= 1 + 1e-9):
+        raise BevkitError(f"red-light crop {c!r}: x0, y0, w, h are fractions of the image and "
+                          "the box must lie inside it (0 <= x0, x0 + w <= 1, same for y)")
+    return (cam, x0, y0, w, h)
 
 
 def _camera(preset: str) -> tuple[int, int]:
@@ -127,6 +172,11 @@ def _paper(**kw) -> RedLightConfig:
 
 
 FRONT_RIGHT = ("cam_front", "cam_right")
+# The far-side light seen from its stop zone, full resolution: the ego's own lamp is 3-4 px
+# wide in the recorded 320x160 front image (x 166-236, y 50-67 over Town03-06, 0-8 m before
+# the line) and ~1.5 px in the 160x80 view, less than the crossing road's lamps beside the ego;
+# this box keeps it at 1:1 (160x80 px of the recorded image, azimuth about -2..+32 deg)
+FAR_LIGHT_CROP = ("cam_front", 0.375, 0.125, 0.5, 0.5)
 
 
 def _cpu(**kw) -> RedLightConfig:
@@ -135,7 +185,7 @@ def _cpu(**kw) -> RedLightConfig:
     # 0.823 (near-side 0.805, far-side 0.891) against 0.680 for the front camera alone, whose
     # view misses the near-side light beside the stop line
     return RedLightConfig(**{"backbone": "resnet18", "image_height": h, "image_width": w,
-                             "cameras": FRONT_RIGHT, **kw})
+                             "cameras": FRONT_RIGHT, "crops": (FAR_LIGHT_CROP,), **kw})
 
 
 def _tiny(**kw) -> RedLightConfig:
@@ -181,17 +231,24 @@ class RedLightClassifier(nn.Module):
         super().__init__()
         self.cfg = cfg = cfg or preset_config("cpu")
         self.net = _make_backbone(cfg)
-        if cfg.n_cameras > 1:          # the head reads the cameras' features side by side
+        if cfg.n_views > 1:            # the head reads the views' features side by side
             head = self.net.get_classifier()
             setattr(self.net, self.net.pretrained_cfg["classifier"],
-                    nn.Linear(cfg.n_cameras * head.in_features, 1))
+                    nn.Linear(cfg.n_views * head.in_features, 1))
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
                              persistent=False)
 
+    def _resize(self, x: torch.Tensor) -> torch.Tensor:
+        if tuple(x.shape[-2:]) == self.cfg.image_size:
+            return x
+        return F.interpolate(x, size=self.cfg.image_size, mode="bilinear", align_corners=False,
+                             antialias=x.shape[-1] > self.cfg.image_width)
+
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3, H, W) (or (B, 3, H, W) for one camera) -> normalised (B * N, 3, h, w)."""
+        """(B, N, 3, H, W) (or (B, 3, H, W) for one camera) -> normalised (B * V, 3, h, w):
+        per frame the N cameras whole, then the crops (V views, frame-major)."""
         n = self.cfg.n_cameras
         if images.dim() == 4 and n == 1:
             images = images[:, None]
@@ -199,16 +256,21 @@ class RedLightClassifier(nn.Module):
             raise BevkitError(f"red-light classifier on {n} camera(s) {list(self.cfg.cameras)} "
                               f"expects images (B, {n}, 3, H, W) in [0, 1], got "
                               f"{tuple(images.shape)}")
-        x = images.flatten(0, 1).float()
-        if tuple(x.shape[-2:]) != self.cfg.image_size:
-            x = F.interpolate(x, size=self.cfg.image_size, mode="bilinear", align_corners=False,
-                              antialias=x.shape[-1] > self.cfg.image_width)
+        images = images.float()
+        B, H, W = images.shape[0], images.shape[-2], images.shape[-1]
+        views = [self._resize(images.flatten(0, 1)).view(B, n, 3, *self.cfg.image_size)]
+        for cam, x0, y0, w, h in self.cfg.crops:
+            c0, r0 = round(x0 * W), round(y0 * H)
+            crop = images[:, self.cfg.cameras.index(cam), :, r0:r0 + round(h * H),
+                          c0:c0 + round(w * W)]
+            views.append(self._resize(crop)[:, None])
+        x = torch.cat(views, 1).flatten(0, 1)
         return (x - self.mean) / self.std
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         feats = self.net.forward_head(self.net.forward_features(self.preprocess(images)),
                                       pre_logits=True)
-        feats = feats.reshape(-1, self.cfg.n_cameras * feats.shape[-1])   # camera-major
+        feats = feats.reshape(-1, self.cfg.n_views * feats.shape[-1])   # view-major
         return self.net.get_classifier()(feats).squeeze(-1)
 
     @torch.no_grad()
@@ -325,6 +387,7 @@ def model_spec(cfg: RedLightConfig) -> dict:
             "backbone": cfg.backbone,
             "input_shape": [3, cfg.image_height, cfg.image_width],
             "cameras": list(cfg.cameras),
+            "crops": [list(c) for c in cfg.crops],
             "classes": ["red_light"]}
 
 
@@ -343,4 +406,4 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
-           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT"]
+           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP"]

@@ -4,7 +4,9 @@ Input: the dataset cameras named by the model config's ``cameras`` (``paper``: `
 the thesis' input; ``cpu`` and ``tiny``: ``cam_front`` and ``cam_right``; ``bevkit train redlight
 --cameras ...`` overrides), area-resampled by the reader to the model's input size
 (``image_width x image_height`` of the preset's `RedLightConfig`: 320x160 in ``paper``, 160x80 in
-``cpu``, 64x32 in ``tiny``). A resumed run keeps the cameras (and the calibration episodes) its
+``cpu``, 64x32 in ``tiny``), or delivered at the recorded 320x160 when the config cuts crops
+(the cpu preset since session 8, `redlight.FAR_LIGHT_CROP`; the model resizes the whole views
+itself). A resumed run keeps the cameras, crops (and the calibration episodes) its
 ``train.json`` records, so an older front-only run resumes as front-only. Label: the recorded
 ``red_light`` flag, "the ego is inside the stop zone of a red light on a lane it travels along"
 (the simulator's rule, `bevkit.sim.infractions.InfractionMonitor.affected_by_red`).
@@ -23,9 +25,9 @@ episodes arrive in bursts; on the cpu run that made the loss swing between 0.01 
 few hundred samples, BatchNorm's running statistics follow the bursts and validation F1 stayed
 0. The task therefore decorrelates the stream itself, like a tf.data shuffle buffer:
 each incoming batch goes into a buffer of ``shuffle_buffer`` frames (cpu 4096, ~7 episodes,
-~160 MB of 160x80 images) and the step trains on as many frames drawn uniformly from the
-buffer (once it is full the incoming frames take the drawn frames' slots; while it fills,
-frames may be drawn twice).
+~160 MB of 160x80 images, 1.3 GB at 320x160 with crops) and the step trains on as many frames
+drawn uniformly from the buffer (once it is full the incoming frames take the drawn frames'
+slots; while it fills, frames may be drawn twice).
 The draws use the rng the loop passes in, so a run is reproducible; the buffer is not part
 of ``last.pt``, so a resumed run refills it (not bit-identical to an uninterrupted one).
 ``shuffle_buffer=0`` turns it off. It runs in `augment`, i.e. only with augmentation on.
@@ -285,8 +287,7 @@ class RedLightTask(Task):
 
     def dataset_kwargs(self) -> dict:
         return {"fields": ("cameras", "red_light"), "cameras": self.cfg.cameras,
-                "camera_size": (self.cfg.image_width, self.cfg.image_height),
-                "fast_decode": True}
+                "camera_size": self.cfg.camera_size, "fast_decode": True}
 
     def build_model(self):
         return rl.RedLightClassifier(self.cfg)
@@ -351,6 +352,8 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu", cameras=
     cfg = rl.RedLightConfig.from_dict(rec["model_config"])
     check_spec(spec, {"input_shape": [3, cfg.image_height, cfg.image_width],
                       "backbone": cfg.backbone}, who)
+    if cfg.crops or spec.get("crops"):
+        check_spec(spec, {"crops": [list(c) for c in cfg.crops]}, who)
     if rl.spec_cameras(spec) != cfg.cameras:
         raise BevkitError(f"{who}: its spec names the cameras {rl.spec_cameras(spec)}, its "
                           f"model config {list(cfg.cameras)}; the record is inconsistent")
@@ -381,17 +384,20 @@ def recorded_choices(out) -> dict:
     if run.get("task") != "redlight":
         return {}
     opts = (run.get("train") or {}).get("options") or {}
-    return {"cameras": list((run.get("model_config") or {}).get("cameras") or ["cam_front"]),
+    mc = run.get("model_config") or {}
+    return {"cameras": list(mc.get("cameras") or ["cam_front"]),
+            "crops": [list(c) for c in mc.get("crops") or []],
             "calib_episodes": int(opts.get("calib_episodes") or 0),
             "apply_calibration": bool(opts.get("apply_calibration"))}
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
-                    cameras=None, calib_episodes=None, apply_calibration=None, out=None,
-                    **changes):
+                    cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
+                    out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives.
-    ``cameras``, ``calib_episodes`` and ``apply_calibration`` default to what the run folder
+    ``cameras``, ``crops``, ``calib_episodes`` and ``apply_calibration`` default to what the
+    run folder
     ``out`` records when it holds a run (so a resume keeps them), else to the preset's (the
     calibrated threshold is not applied)."""
     if preset not in PRESETS:
@@ -401,6 +407,9 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
     cameras = cameras if cameras is not None else rec.get("cameras")
     if cameras is not None:
         model["cameras"] = list(cameras)
+    crops = crops if crops is not None else rec.get("crops")
+    if crops is not None:
+        model["crops"] = [list(c) for c in crops]
     if calib_episodes is None:
         calib_episodes = rec.get("calib_episodes", CALIB_EPISODES[preset])
     if apply_calibration is None:
