@@ -229,9 +229,9 @@ def test_npc_passes_a_walker_beside_its_body_but_stops_for_one_ahead_or_the_ego_
 
 
 def test_no_building_stands_on_a_light_pole():
-    """Every light pole keeps `POLE_CLEARANCE_M` of free ground around it in every town: no
-    building's footprint comes that close (before the rule a Town05 building stood over a
-    far-side pole, and its head was invisible from its whole approach)."""
+    """Every light pole stands at least `POLE_CLEARANCE_M` from every building's footprint in
+    every town (before the rule a Town05 far-side pole stood inside a building, and its head
+    was invisible from its whole approach)."""
     from bevkit.sim.town import POLE_CLEARANCE_M, _box_poly
     import cv2
     for name in ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06"):
@@ -240,5 +240,5 @@ def test_no_building_stands_on_a_light_pole():
             for x, y, length, width, yaw, _ in town.buildings:
                 box = _box_poly(np.array([x, y]), yaw, length, width).astype(np.float32)
                 d = cv2.pointPolygonTest(box, (float(lt.pole_xy[0]), float(lt.pole_xy[1])), True)
-                assert d < -POLE_CLEARANCE_M + 0.5, \
+                assert d <= -POLE_CLEARANCE_M + 1e-6, \
                     f"{name} light {li}: a building {-d:.2f} m from its pole"

@@ -139,8 +139,8 @@ def _setup(model_name: str, preset: str, batch: int, device):
 
         model = m.build(preset)
         cfg = model.cfg
-        images = torch.rand(batch, cfg.n_cameras, 3, cfg.image_height, cfg.image_width,
-                            generator=g)
+        w, h = cfg.camera_size            # the recorded size when the model cuts crops
+        images = torch.rand(batch, cfg.n_cameras, 3, h, w, generator=g)
         label = (torch.rand(batch, generator=g) < 0.5).float().to(device)
         inputs = (images.to(device),)
 
@@ -148,7 +148,7 @@ def _setup(model_name: str, preset: str, batch: int, device):
             return m.loss(out, label)
 
         summary = {"backbone": cfg.backbone, "image_hw": [cfg.image_height, cfg.image_width],
-                   "cameras": list(cfg.cameras)}
+                   "cameras": list(cfg.cameras), "crops": [list(c) for c in cfg.crops]}
     else:
         raise SystemExit(f"unknown model {model_name!r}")
     return model.to(device), summary, inputs, loss_fn

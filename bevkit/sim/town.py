@@ -31,7 +31,7 @@ STOP_SETBACK = 3.0       # stop line before the mouth of a junction [m]
 NEAR_POLE_PAST_LINE_M = 1.5   # a near-side light's pole stands this far past its stop line
 NEAR_HOUSING_TOE_DEG = 30.0   # ... and its lamps turn this far from the approach's axis, towards
                               # its lane, so a car standing at the line still sees them face on
-POLE_CLEARANCE_M = 1.5   # no building within this of a light pole (one once hid a far-side head)
+POLE_CLEARANCE_M = 1.0   # a light pole stands at least this far from any building [m]
 INDEX_CELL = 8.0         # spatial-index cell [m]
 
 GREEN, YELLOW, RED = 0, 1, 2
@@ -918,18 +918,6 @@ class _Builder:
         for isl in getattr(self, "island", []):
             cv2.fillPoly(occ, [to_px(isl)], 1)  # roundabout islands stay free of buildings
         occ = cv2.dilate(occ, np.ones((3, 3), np.uint8))
-        for lt in self.lights:
-            # a pole that lands on a (curving) road moves to the nearest spot off it
-            if on_road(lt.pole_xy):
-                ring = [lt.pole_xy + r * np.array([math.cos(a), math.sin(a)])
-                        for r in np.arange(0.5, 12.0, 0.5)
-                        for a in np.linspace(0, 2 * math.pi, 24, endpoint=False)]
-                lt.pole_xy = next((q for q in ring if not on_road(q)), lt.pole_xy)
-            # keep buildings off the pole: a far-side pole at a T-junction's stem stands in the
-            # block beyond the crossing road, where a building once swallowed it whole (Town05
-            # light 18, invisible from its whole approach)
-            cv2.circle(occ, tuple(int(v) for v in to_px(lt.pole_xy)),
-                       int(math.ceil(POLE_CLEARANCE_M / res)), 1, -1)
         buildings = []
         for _, a, b, ids in self.road_dirs[::2]:
             lane = self.lanes[ids[-1]]
@@ -969,7 +957,24 @@ class _Builder:
                     q = np.asarray(lane.position(s, lat - 1.0))
                     props.append((q[0], q[1], 0.8, 0.8, float(lane.heading_at(s)), 1.0))  # box
         props = [p for p in props if not on_road(p[:2])]
+        boxes = [_box_poly(b[:2], b[4], b[2], b[3]).astype(np.float32) for b in self.buildings]
+
+        def near_building(p) -> bool:
+            return any(cv2.pointPolygonTest(box, (float(p[0]), float(p[1])), True)
+                       > -POLE_CLEARANCE_M for box in boxes)
+
         for lt in self.lights:
+            # a pole that lands on a (curving) road or in or against a building moves to the
+            # nearest spot clear of both: a far-side pole at a T-junction's stem stands in the
+            # block beyond the crossing road, where a building once hid it whole (Town05
+            # light 18, invisible from its whole approach). Poles only matter to the cameras
+            # and static collisions, so moving one changes nothing else in the simulation.
+            if on_road(lt.pole_xy) or near_building(lt.pole_xy):
+                ring = [lt.pole_xy + r * np.array([math.cos(a), math.sin(a)])
+                        for r in np.arange(0.5, 12.0, 0.5)
+                        for a in np.linspace(0, 2 * math.pi, 24, endpoint=False)]
+                lt.pole_xy = next((q for q in ring if not on_road(q) and not near_building(q)),
+                                  lt.pole_xy)
             props.append((lt.pole_xy[0], lt.pole_xy[1], 0.35, 0.35, 0.0, 5.5))
         self.props = np.asarray(props, float).reshape(-1, 6)
 
