@@ -360,3 +360,16 @@ def test_a_crop_run_trains_records_its_box_and_gets_full_resolution_in_the_loop(
     # eval reads the recorded size too
     assert main(["eval", "redlight", "--ckpt", str(out), "--data", str(data), "--threads", "1",
                  "--out", str(tmp_path / "ev")]) == 0
+
+
+def test_a_cpu_run_from_before_crops_resumes_without_one(tmp_path):
+    """The cpu preset cuts the far-side crop now; a run folder whose train.json predates crops
+    (`runs/redlight-cpu-x3`, the committed checkpoint's run) resumes as it was trained."""
+    (tmp_path / "train.json").write_text(json.dumps(
+        {"task": "redlight", "model_config": {"backbone": "resnet18",
+                                              "cameras": ["cam_front", "cam_right"]},
+         "train": {"options": {"calib_episodes": 6}}}))
+    task, _ = T.task_and_config("cpu", out=tmp_path)
+    assert task.cfg.crops == () and task.cfg.camera_size == (160, 80)
+    fresh, _ = T.task_and_config("cpu", out=tmp_path / "new")
+    assert fresh.cfg.crops == (rl.FAR_LIGHT_CROP,)
