@@ -234,7 +234,7 @@ def test_no_building_stands_on_a_light_pole():
     was invisible from its whole approach)."""
     from bevkit.sim.town import POLE_CLEARANCE_M, _box_poly
     import cv2
-    for name in ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06"):
+    for name in TOWNS:
         town = get_town(name)
         for li, lt in enumerate(town.lights):
             for x, y, length, width, yaw, _ in town.buildings:

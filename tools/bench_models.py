@@ -148,7 +148,7 @@ def _setup(model_name: str, preset: str, batch: int, device):
             return m.loss(out, label)
 
         summary = {"backbone": cfg.backbone, "image_hw": [cfg.image_height, cfg.image_width],
-                   "cameras": list(cfg.cameras), "crops": [list(c) for c in cfg.crops]}
+                   "cameras": list(cfg.cameras), "crops": cfg.to_dict()["crops"]}
     else:
         raise SystemExit(f"unknown model {model_name!r}")
     return model.to(device), summary, inputs, loss_fn

@@ -350,10 +350,9 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu", cameras=
     spec = rec.get("model_spec") or {}
     check_spec(spec, expected_spec(input_shape), who)
     cfg = rl.RedLightConfig.from_dict(rec["model_config"])
-    check_spec(spec, {"input_shape": [3, cfg.image_height, cfg.image_width],
-                      "backbone": cfg.backbone}, who)
-    if cfg.crops or spec.get("crops"):
-        check_spec(spec, {"crops": [list(c) for c in cfg.crops]}, who)
+    own = rl.model_spec(cfg)          # what its config implies; specs before crops lack them
+    check_spec(spec, {k: own[k] for k in ("input_shape", "backbone")
+                      + (("crops",) if cfg.crops or spec.get("crops") else ())}, who)
     if rl.spec_cameras(spec) != cfg.cameras:
         raise BevkitError(f"{who}: its spec names the cameras {rl.spec_cameras(spec)}, its "
                           f"model config {list(cfg.cameras)}; the record is inconsistent")
@@ -386,7 +385,7 @@ def recorded_choices(out) -> dict:
     opts = (run.get("train") or {}).get("options") or {}
     mc = run.get("model_config") or {}
     return {"cameras": list(mc.get("cameras") or ["cam_front"]),
-            "crops": [list(c) for c in mc.get("crops") or []],
+            "crops": mc.get("crops") or [],
             "calib_episodes": int(opts.get("calib_episodes") or 0),
             "apply_calibration": bool(opts.get("apply_calibration"))}
 
