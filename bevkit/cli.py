@@ -182,7 +182,7 @@ def cmd_train_ppo(args) -> int:
     from bevkit.train.ppo import train_command
     _out_folder(args.out)
     summary = train_command(args.preset, args.seed, args.obs, args.out, args.steps, args.minutes,
-                            hyperparameters=args.hp)
+                            hyperparameters=args.hp, init=args.init)
     print(json.dumps(summary))
     return 0
 
@@ -390,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",
                    help="override a PPO hyper-parameter of the preset, repeatable "
                         "(e.g. --hp bc_steps=48000); kept in train.json")
+    p.add_argument("--init", metavar="AGENT",
+                   help="start from this frozen agent's weights (name or folder) instead of "
+                        "the imitation warm start: fine-tuning, e.g. --init gt-tl-binary-cpu-s0 "
+                        "--obs pred_tl_binary; its pipeline must mean the same channels")
     p.set_defaults(func=cmd_train_ppo)
 
     for name, what in (("simplebev", "the SimpleBEV multi-head BEV segmenter"),

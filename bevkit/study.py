@@ -13,8 +13,10 @@ Experiments (SPEC 14), by the folder their results go to under ``OUT/drive/``:
 roads and lanes, no fine-tuning), ``pred_route_frozen`` (the same agents with the route model's
 route, no fine-tuning; not a thesis row), ``no_road_lane``, ``target_heatmap``, ``pred_route`` (one agent,
 twice the PPO budget), ``gt_tl_binary``, ``pred_tl_binary`` and ``tl_flag_measurement`` (agents
-trained with that pipeline), and ``pred_tl_binary_frozen`` (the ``gt_tl_binary`` agents driven
-with the classifier's channel, no fine-tuning; not a thesis row).
+trained with that pipeline), ``pred_tl_binary_frozen`` (the ``gt_tl_binary`` agents driven
+with the classifier's channel, no fine-tuning; not a thesis row) and
+``pred_tl_binary_finetuned`` (the ``gt_tl_binary`` agents fine-tuned by PPO with the
+classifier's channel, ``--init``, the same budget again; `FINE_TUNED`).
 
 Perception models used in the loop are this study's runs (``RUNS/simplebev-2c``, ``RUNS/route``,
 ``RUNS/redlight``), passed as ``BEVKIT_MODELS``; with ``frozen_agents`` (the quickstart) the
@@ -35,7 +37,10 @@ from pathlib import Path
 from bevkit import BevkitError
 
 AGENT_EXPERIMENTS = ("no_road_lane", "target_heatmap", "pred_route", "gt_tl_binary",
-                     "pred_tl_binary", "tl_flag_measurement")
+                     "pred_tl_binary", "pred_tl_binary_finetuned", "tl_flag_measurement")
+# experiment -> (the pipeline it trains with, the experiment whose agent of the same seed it
+# starts from with --init); the others train with their own name's pipeline from scratch
+FINE_TUNED = {"pred_tl_binary_finetuned": ("pred_tl_binary", "gt_tl_binary")}
 
 
 @dataclass
@@ -59,6 +64,11 @@ class StudyConfig:
         self.data = self.data or f"datasets/{self.preset}"
         self.runs = self.runs or f"runs/study-{self.preset}"
         self.out = self.out or f"reports/{self.preset}"
+        for exp, (_, base) in FINE_TUNED.items():
+            if exp in self.experiments and base not in self.experiments[
+                    :list(self.experiments).index(exp)]:
+                raise BevkitError(f"study experiment {exp} fine-tunes the {base} agents: list "
+                                  f"{base} before it")
 
 
 PRESETS = {
@@ -102,9 +112,9 @@ def plan(c: StudyConfig) -> list[Step]:
             Step(f"eval-{m}", ["eval", m, "--ckpt", f"{runs}/{m}", "--data", data, "--out",
                                f"{out}/{m}", "--json"], stdout=f"{out}/{m}/eval.log.json")]
 
-    def ppo(name, obs, seed, factor=1.0):
+    def ppo(name, obs, seed, factor=1.0, init=None):
         argv = ["train", "ppo", "--preset", P, "--seed", str(seed), "--obs", obs, "--out",
-                f"{runs}/{name}"]
+                f"{runs}/{name}"] + (["--init", init] if init else [])
         if c.ppo_minutes > 0:
             argv += ["--minutes", str(c.ppo_minutes * factor)]
         elif factor != 1.0:
@@ -136,8 +146,10 @@ def plan(c: StudyConfig) -> list[Step]:
         seeds = c.seeds[:1] if exp == "pred_route" else c.seeds
         for s in seeds:
             name = f"{exp.replace('_', '-')}-{P}-s{s}"
-            steps.append(ppo(name, exp, s, 2.0 if exp == "pred_route" else 1.0))
-            steps.append(drive(exp, f"{runs}/{name}/agent", exp, name, models))
+            obs, base = FINE_TUNED.get(exp, (exp, None))
+            init = f"{runs}/{base.replace('_', '-')}-{P}-s{s}/agent" if base else None
+            steps.append(ppo(name, obs, s, 2.0 if exp == "pred_route" else 1.0, init))
+            steps.append(drive(exp, f"{runs}/{name}/agent", obs, name, models))
             if exp == "gt_tl_binary":   # the same agent with the classifier's channel, frozen
                 steps.append(drive("pred_tl_binary_frozen", f"{runs}/{name}/agent",
                                    "pred_tl_binary", name, models))

@@ -191,6 +191,14 @@ def test_cli_train_ppo_with_a_bad_hp_exits_2_and_writes_nothing(tmp_path, capsys
     assert "gamma" in capsys.readouterr().err and not (tmp_path / "r").exists()
 
 
+def test_cli_train_ppo_with_a_missing_init_agent_exits_2_and_writes_nothing(tmp_path, capsys):
+    from bevkit.cli import main
+    assert main(["train", "ppo", "--preset", "tiny", "--out", str(tmp_path / "r"),
+                 "--init", "no-such-agent"]) == 2
+    assert "no agent 'no-such-agent'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_agent_trained_with_one_pipeline_is_refused_with_another(tmp_path):
     from bevkit.agents import load_agent, save_agent
     save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
@@ -205,6 +213,59 @@ def test_agent_trained_with_one_pipeline_is_refused_with_another(tmp_path):
         load_agent(str(tmp_path / "a"), obs="no_road_lane")
     with pytest.raises(BevkitError, match="no agent"):
         load_agent(str(tmp_path / "missing"))
+
+
+def test_init_fine_tunes_a_frozen_agent_and_records_it(tmp_path):
+    from safetensors.torch import load_file
+    ppo = get_ppo_config("tiny", total_steps=128)
+    train(ppo, seed=0, out=tmp_path / "base", env_fn=ToyTask, progress=False)
+    base = load_file(str(tmp_path / "base" / "agent" / "policy.safetensors"))
+    # no steps: the saved policy is the init agent's, weight for weight
+    train(get_ppo_config("tiny", total_steps=0), seed=3, out=tmp_path / "copy", env_fn=ToyTask,
+          progress=False, init=str(tmp_path / "base" / "agent"))
+    copy = load_file(str(tmp_path / "copy" / "agent" / "policy.safetensors"))
+    assert all(torch.equal(base[k], copy[k]) for k in base)
+    # one update moves it, and train.json and the agent record where it started
+    out = tmp_path / "ft"
+    s = train(ppo, seed=3, out=out, env_fn=ToyTask, progress=False,
+              init=str(tmp_path / "base" / "agent"))
+    ft = load_file(str(out / "agent" / "policy.safetensors"))
+    assert s["global_step"] == 128 and not all(torch.equal(base[k], ft[k]) for k in base)
+    rec = json.loads((out / "train.json").read_text())["init"]
+    assert rec["agent"] == "base" and rec["source"] == str(tmp_path / "base" / "agent")
+    assert rec["global_step"] == 128 and rec["obs"] == "privileged"
+    assert json.loads((out / "agent" / "agent.json").read_text())["init"]["agent"] == "base"
+    # a resume keeps the start; another --init is refused, the state left as it was
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(BevkitError, match="started from .*base/agent, not --init other"):
+        train(ppo, seed=3, out=out, env_fn=ToyTask, progress=False, init="other")
+    assert (out / "last.pt").read_bytes() == before
+    with pytest.raises(BevkitError, match="started from scratch, not --init"):
+        train(ppo, seed=0, out=tmp_path / "base", env_fn=ToyTask, progress=False,
+              init=str(tmp_path / "base" / "agent"))
+
+
+def test_init_is_refused_with_a_warm_start_or_other_channels(tmp_path):
+    from bevkit.agents import save_agent
+    save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
+                                                         "preset": "tiny", "seed": 0})
+    with pytest.raises(BevkitError, match="no imitation warm start: drop --hp bc_steps=64"):
+        train(get_ppo_config("tiny", bc_steps=64), out=tmp_path / "r1", env_fn=ToyTask,
+              progress=False, init=str(tmp_path / "a"))
+    with pytest.raises(BevkitError, match="'toy' was trained with observation pipeline "
+                                          "'privileged'.*cannot run with 'no_road_lane'"):
+        train(get_ppo_config("tiny"), obs="no_road_lane", out=tmp_path / "r2", env_fn=ToyTask,
+              progress=False, init=str(tmp_path / "a"))
+    save_agent(tmp_path / "b", RoachPolicy(15, 48, 6), {"name": "cpu-toy", "obs": "privileged",
+                                                         "preset": "cpu", "seed": 0})
+    with pytest.raises(BevkitError, match="trained at preset 'cpu', this run is 'tiny'"):
+        train(get_ppo_config("tiny"), out=tmp_path / "r3", env_fn=ToyTask, progress=False,
+              init=str(tmp_path / "b"))
+    with pytest.raises(BevkitError, match="no agent 'nowhere'"):
+        train(get_ppo_config("tiny"), out=tmp_path / "r4", env_fn=ToyTask, progress=False,
+              init="nowhere")
+    assert not (tmp_path / "r1" / "last.pt").exists()
+    assert not list((tmp_path / "r2").glob("*.pt"))
 
 
 # -------------------------------------------------------------------------------------------------

@@ -168,3 +168,25 @@ def test_a_frozen_swap_is_compared_with_the_agents_it_drives():
     assert any("classifier's channel, no fine-tuning: DS 0.540 against 0.680 with the "
                "ground-truth channel (-0.140)." in line for line in lines)
     assert same_agents_ds(drive, "pred_route_frozen", "privileged") == (None, None)
+
+
+def test_the_fine_tuned_light_row_is_compared_with_the_agents_it_started_from():
+    """Only seed 0 was fine-tuned: it is compared with gt-tl-binary-cpu-s0 (0.68), not the
+    mean of both seeds; Table 4.6 gives it a row of its own beside the thesis' from-scratch
+    row, which stays 'not run'."""
+    from bevkit.report.study import drive_table
+    drive = {"gt_tl_binary": [_drive("gt-tl-binary-cpu-s0", 0.68, 1.1, 0.6),
+                              _drive("gt-tl-binary-cpu-s1", 0.83, 1.0, 0.8)],
+             "privileged": [_drive("roach-cpu-s0", 0.7, 1.0, 0.7)],
+             "pred_tl_binary_finetuned": [_drive("pred-tl-binary-finetuned-cpu-s0", 0.6, 1.0,
+                                                 0.6)]}
+    lines = findings(None, None, drive)
+    assert "The predicted binary light channel costs some DS (thesis 0.659): not run from " \
+           "scratch; fine-tuned from the ground-truth-channel agents, reproduced (bevkit 0.600 " \
+           "vs 0.680 with the ground-truth channel, same seeds)." in lines
+    table = drive_table("4.6", drive)
+    assert ("| predicted binary light channel | 0.659 +- 0.141 | 0.779 +- 0.093 | "
+            "0.892 +- 0.071 | not run | not run | not run | - | - |") in table
+    assert ("| predicted binary light channel, fine-tuned from the ground-truth-channel agents "
+            "(not in the thesis) | - | - | - | 0.600 | 1.000 | 0.600 | 0.700 | "
+            "pred-tl-binary-finetuned-cpu-s0 |") in table

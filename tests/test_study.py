@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import pytest
+
+from bevkit import BevkitError
 from bevkit.study import AGENT_EXPERIMENTS, PRESETS, StudyConfig, plan, run
 
 
@@ -21,6 +24,17 @@ def test_cpu_plan_has_every_thesis_experiment():
             "endless-cpu", "--obs", "pred_route"]
     for exp in AGENT_EXPERIMENTS:
         assert any(n.startswith(f"drive-{exp}-") for n in steps), exp
+    # the fine-tuned light agents start from the ground-truth-channel agents of their seed
+    for s in (0, 1, 2):
+        ft = steps[f"train-pred-tl-binary-finetuned-cpu-s{s}"].argv
+        assert ft[ft.index("--obs") + 1] == "pred_tl_binary"
+        assert ft[ft.index("--init") + 1] == f"runs/study-cpu/gt-tl-binary-cpu-s{s}/agent"
+        names = list(steps)
+        assert names.index(f"train-gt-tl-binary-cpu-s{s}") < names.index(
+            f"train-pred-tl-binary-finetuned-cpu-s{s}")
+    with pytest.raises(BevkitError, match="pred_tl_binary_finetuned fine-tunes the "
+                                          "gt_tl_binary agents: list gt_tl_binary before it"):
+        StudyConfig(experiments=("pred_tl_binary_finetuned", "gt_tl_binary"))
     # the predicted-route agent: one seed, twice the budget (Table 4.5)
     pr = [s for n, s in steps.items() if n.startswith("train-pred-route")]
     assert len(pr) == 1 and pr[0].argv[-2:] == ["--minutes", "120.0"]

@@ -55,6 +55,11 @@ EXPERIMENTS = {
     # classifier's channel, no fine-tuning (Table 4.3's protocol applied to the light)
     "pred_tl_binary_frozen": ("ground-truth-channel agents with the predicted channel (no "
                               "fine-tuning; not in the thesis)", (None, None, None), ("4.6",)),
+    # not a thesis row: the gt_tl_binary agents fine-tuned by PPO with the classifier's
+    # channel (--init; the thesis' row above trains from scratch)
+    "pred_tl_binary_finetuned": ("predicted binary light channel, fine-tuned from the "
+                                 "ground-truth-channel agents (not in the thesis)",
+                                 (None, None, None), ("4.6",)),
     "tl_flag_measurement": ("binary light flag in the measurement vector",
                             ((0.05, None), None, None), ("4.6",)),
 }
@@ -138,11 +143,12 @@ def agent_seed(result: dict) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def privileged_same_seeds(drive: dict, exp: str) -> float | None:
-    """Mean DS of the privileged agents with the seeds that experiment ``exp`` has: the paired
-    baseline (seeds differ by about 0.1 DS, more than some effects measured against them)."""
+def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> float | None:
+    """Mean DS of the privileged agents (or ``base``'s) with the seeds that experiment ``exp``
+    has: the paired baseline (seeds differ by about 0.1 DS, more than some effects measured
+    against them)."""
     seeds = {agent_seed(r) for r in drive.get(exp, [])}
-    rows = [r for r in drive.get("privileged", []) if agent_seed(r) in seeds - {None}]
+    rows = [r for r in drive.get(base, []) if agent_seed(r) in seeds - {None}]
     return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
 
 
@@ -222,7 +228,13 @@ def findings(iou4, iou2, drive) -> list[str]:
             ("tl_flag_measurement", "The light flag in the measurement vector fails (thesis "
              "DS < 0.05)", lambda d, p: d < 0.1)):
         d, p = paired(exp)
-        if d is None:
+        ft, ft_base = ds("pred_tl_binary_finetuned"), privileged_same_seeds(
+            drive, "pred_tl_binary_finetuned", "gt_tl_binary")
+        if d is None and exp == "pred_tl_binary" and ft is not None and ft_base is not None:
+            out.append(f"{claim}: not run from scratch; fine-tuned from the ground-truth-channel "
+                       f"agents, {'reproduced' if ft < ft_base else 'not reproduced'} (bevkit "
+                       f"{ft:.3f} vs {ft_base:.3f} with the ground-truth channel, same seeds).")
+        elif d is None:
             out.append(f"{claim}: not run.")
         else:
             vs = "" if p is None or exp in ("target_heatmap", "tl_flag_measurement") else \

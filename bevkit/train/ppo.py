@@ -418,11 +418,34 @@ def _jsonable(cfg: PPOConfig) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
+def init_policy(policy, init: str, obs: str, ppo: PPOConfig) -> dict:
+    """Copy a frozen agent's weights into `policy` (``--init``: fine-tuning). The agent must
+    have been trained with a pipeline whose channels mean the same as `obs` (e.g. gt_tl_binary
+    for pred_tl_binary), at the same preset, with the same network. -> the record of the init."""
+    from bevkit.agents import load_agent
+    agent = load_agent(init, obs=obs)
+    if agent.preset != ppo.preset:
+        raise BevkitError(f"--init agent '{agent.name}' was trained at preset '{agent.preset}', "
+                          f"this run is '{ppo.preset}'; use an agent of the same preset")
+    if agent.policy.spec() != policy.spec():
+        raise BevkitError(f"--init agent '{agent.name}' has another network ({agent.policy.spec()}) "
+                          f"than this run builds ({policy.spec()}); check --hp "
+                          f"policy_ignore_controls and the preset")
+    policy.load_state_dict(agent.policy.state_dict())
+    training = agent.meta.get("training") or {}
+    return {"agent": agent.name, "source": str(init), "obs": agent.pipeline,
+            "git_revision": agent.meta.get("git_revision"),
+            "global_step": training.get("global_step"),
+            "elapsed_s": training.get("elapsed_s")}
+
+
 def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Path = "runs/ppo",
           env_preset: str | None = None, env_fn=None, progress: bool = True,
-          name: str | None = None) -> dict:
+          name: str | None = None, init: str | None = None) -> dict:
     """Train (or resume) a PPO agent; returns a summary dict. `env_fn` replaces the driving env
-    (tests use a toy task with the same observation spaces)."""
+    (tests use a toy task with the same observation spaces). `init`: a frozen agent (name or
+    folder) whose weights the policy starts from instead of the imitation warm start
+    (fine-tuning, e.g. a ground-truth-channel agent with the predicted channel)."""
     import gymnasium as gym  # noqa: F401
     from tqdm import tqdm
     from bevkit.agents import git_revision, save_agent
@@ -445,6 +468,9 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     policy = RoachPolicy(C, H, M, ignore_controls=ppo.policy_ignore_controls)
     opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
 
+    if init is not None and ppo.bc_steps > 0:
+        raise BevkitError(f"--init starts from a trained driver, so there is no imitation warm "
+                          f"start: drop --hp bc_steps={ppo.bc_steps} (it defaults to 0 with --init)")
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
              "episodes": 0, "resumes": 0, "curve": [], "evals": []}
     ckpt = out / "last.pt"
@@ -458,6 +484,12 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             raise BevkitError(
                 f"{out} holds a run with --obs {meta['obs']} --preset {meta['preset']} --seed "
                 f"{meta['seed']}; resume it with those or choose another --out")
+        started = meta.get("init") or {}
+        if init is not None and str(init) not in (started.get("agent"), started.get("source")):
+            raise BevkitError(f"{out} holds a run started from "
+                              f"{started.get('source') or 'scratch'}, not --init {init}; resume "
+                              f"it {'with that' if started else 'without --init'} or choose "
+                              f"another --out")
         changed = _changed_hyperparameters(meta.get("ppo"), ppo)
         if changed:
             raise BevkitError(
@@ -471,12 +503,16 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         torch.set_rng_state(saved["torch_rng"])
         print(f"resuming {out} at step {state['global_step']} (update {state['update']})",
               flush=True)
+    elif init is not None:
+        state["init"] = init_policy(policy, init, obs, ppo)
     for g in opt.param_groups:
         g["lr"] = state["lr"]
 
     meta = {"name": name, "obs": obs, "preset": ppo.preset, "env_preset": env_preset,
             "seed": seed, "ppo": _jsonable(ppo), "env_config": env_cfg,
             "git_revision": git_revision(), "algorithm": "PPO (bevkit.train.ppo)"}
+    if state.get("init"):
+        meta["init"] = state["init"]
     (out / "train.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
 
     T, N = ppo.n_steps, ppo.n_envs
@@ -541,7 +577,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         tmp = out / "last.pt.tmp"
         torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(),
                     "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed",
-                                                                  "ppo")},
+                                                                  "ppo", "init") if k in meta},
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(ckpt)
         save_agent(out / "agent", policy, {**meta, "training": {
@@ -549,6 +585,12 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             "last_eval": state["evals"][-1] if state["evals"] else None})
         write_curve(out, state)
 
+    if state.get("init") and state["global_step"] == 0 and not state["evals"]:
+        if ppo.eval_every:   # the starting driver takes part in the selection
+            ev = evaluate_and_select(0, f"init from {state['init']['agent']}")
+            print(f"init from {state['init']['agent']}: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
+                  f"IS {ev['IS']:.3f}", flush=True)
+        save()
     if warm_started_now:
         save()              # an interruption from here on resumes after the warm start
     stopped = "total_steps"
@@ -729,11 +771,16 @@ def parse_hyperparameters(items) -> dict:
 
 def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int | None = None,
                   max_minutes: float | None = None, progress: bool = True,
-                  hyperparameters=None) -> dict:
-    """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides."""
+                  hyperparameters=None, init: str | None = None) -> dict:
+    """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides; `init`
+    a frozen agent to fine-tune (no warm start unless --hp bc_steps says otherwise)."""
     from bevkit.env.pipelines import Pipeline
     Pipeline(obs).check_available()
     changes = parse_hyperparameters(hyperparameters)
+    if init is not None:
+        from bevkit.agents import load_agent
+        load_agent(init, obs=obs)          # a missing or incompatible agent fails here
+        changes.setdefault("bc_steps", 0)
     ppo = get_ppo_config(preset, total_steps=total_steps, max_minutes=max_minutes, **changes)
     os.environ.setdefault("OMP_NUM_THREADS", str(ppo.torch_threads))
-    return train(ppo, obs=obs, seed=seed, out=out, progress=progress)
+    return train(ppo, obs=obs, seed=seed, out=out, progress=progress, init=init)
