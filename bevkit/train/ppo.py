@@ -428,9 +428,9 @@ def init_policy(policy, init: str, obs: str, ppo: PPOConfig) -> dict:
         raise BevkitError(f"--init agent '{agent.name}' was trained at preset '{agent.preset}', "
                           f"this run is '{ppo.preset}'; use an agent of the same preset")
     if agent.policy.spec() != policy.spec():
-        raise BevkitError(f"--init agent '{agent.name}' has another network ({agent.policy.spec()}) "
-                          f"than this run builds ({policy.spec()}); check --hp "
-                          f"policy_ignore_controls and the preset")
+        raise BevkitError(f"--init agent '{agent.name}' has another network "
+                          f"({agent.policy.spec()}) than this run builds ({policy.spec()}); "
+                          f"check --hp policy_ignore_controls and the preset")
     policy.load_state_dict(agent.policy.state_dict())
     training = agent.meta.get("training") or {}
     return {"agent": agent.name, "source": str(init), "obs": agent.pipeline,
@@ -470,7 +470,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
 
     if init is not None and ppo.bc_steps > 0:
         raise BevkitError(f"--init starts from a trained driver, so there is no imitation warm "
-                          f"start: drop --hp bc_steps={ppo.bc_steps} (it defaults to 0 with --init)")
+                          f"start: drop --hp bc_steps={ppo.bc_steps} (it defaults to 0 with "
+                          f"--init)")
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
              "episodes": 0, "resumes": 0, "curve": [], "evals": []}
     ckpt = out / "last.pt"
@@ -773,7 +774,7 @@ def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int |
                   max_minutes: float | None = None, progress: bool = True,
                   hyperparameters=None, init: str | None = None) -> dict:
     """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides; `init`
-    a frozen agent to fine-tune (no warm start unless --hp bc_steps says otherwise)."""
+    a frozen agent to fine-tune (bc_steps defaults to 0: no warm start)."""
     from bevkit.env.pipelines import Pipeline
     Pipeline(obs).check_available()
     changes = parse_hyperparameters(hyperparameters)
