@@ -278,6 +278,47 @@ def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, cap
     assert n == 30 and errors == ep["errors"]
 
 
+def _tool(name):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_trace_stretches_give_the_channels_onset_lag_and_the_run_after():
+    tool = _tool("redlight_trace")
+    label = [0] * 4 + [1] * 6 + [0] * 4 + [1] * 3 + [0] * 2
+    chan = [1, 0, 0, 0] + [0, 0, 1, 1, 0, 1] + [0] * 4 + [0, 0, 0] + [0, 0]
+    event = [0] * 10 + [1] + [0] * 8            # a run one step after the first stretch
+    rows = [{"step": i + 1, "speed": 5.0 - 0.5 * i, "label": lb, "channel": c,
+             "red_light_event": e} for i, (lb, c, e) in enumerate(zip(label, chan, event))]
+    first, second = tool.stretches(rows)
+    assert (first["start_step"], first["steps"], first["channel_lag_steps"]) == (5, 6, 2)
+    assert first["channel_on_share"] == 0.5 and first["red_light_run"] is True
+    assert first["channel"] == "1000|001101|00000" and first["speed_at_onset"] == 3.0
+    assert (second["start_step"], second["channel_lag_steps"], second["red_light_run"]) == \
+        (15, None, False)
+    s = tool.summary({"agent": "a", "suite": "x", "episode": 0, "town": "Town01", "seed": 1,
+                      "steps": rows})
+    assert (s["label_steps"], s["missed_steps"], s["false_on_steps"], s["red_light_events"]) \
+        == (9, 6, 1, 1)
+
+
+def test_trace_runs_a_suite_episode_with_the_classifier_in_the_loop(run2, tmp_path):
+    from bevkit.agents import save_agent
+    from bevkit.models.roach_policy import RoachPolicy
+    save_agent(tmp_path / "agent", RoachPolicy(12, 48, 6),
+               {"name": "toy-tl", "obs": "gt_tl_binary", "preset": "tiny", "seed": 0})
+    tool = _tool("redlight_trace")
+    tr = tool.trace_episode(str(tmp_path / "agent"), "endless-tiny", 0,
+                            models={"redlight": str(run2)}, max_steps=4)
+    assert [r["step"] for r in tr["steps"]] == [1, 2, 3, 4]
+    for r in tr["steps"]:
+        assert 0.0 <= r["prob"] <= 1.0 and r["channel"] == int(r["prob"] >= 0.5)
+        assert r["label"] in (0, 1)
+
+
 # -------------------------------------------------------------------------------------------------
 # full-resolution crops (the cpu preset's far-side light box)
 # -------------------------------------------------------------------------------------------------
