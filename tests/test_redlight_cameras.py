@@ -246,17 +246,17 @@ def test_cameras_the_dataset_or_rig_lacks_are_refused(data, run2, tmp_path, caps
 # -------------------------------------------------------------------------------------------------
 # tools/redlight_errors.py (the diagnosis behind reports/cpu/redlight)
 # -------------------------------------------------------------------------------------------------
-def _errors_tool():
+def _tool(name):
+    """A script of tools/ imported as a module."""
     import importlib.util
-    spec = importlib.util.spec_from_file_location("redlight_errors",
-                                                  REPO / "tools" / "redlight_errors.py")
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
 def test_label_context_names_each_frame_by_its_place_in_the_label_sequence():
-    tool = _errors_tool()
+    tool = _tool("redlight_errors")
     red = np.array([0] * 12 + [1] * 14 + [0] * 12, bool)
     speed = np.where(np.arange(38) < 20, 3.0, 0.0)          # standing from frame 20 on
     ctx = tool.label_context(red, speed)
@@ -267,7 +267,7 @@ def test_label_context_names_each_frame_by_its_place_in_the_label_sequence():
 
 
 def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, capsys):
-    tool = _errors_tool()
+    tool = _tool("redlight_errors")
     out = tool.main(["--ckpt", str(run2), "--data", str(data), "--calibration", "--json"])
     assert out["split"] == "train" and out["frames"] == 30           # episode 0 only
     (ep,) = out["episodes"]
@@ -276,14 +276,6 @@ def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, cap
     n = sum(v["frames"] for st in out["styles"].values() for v in st.values())
     errors = sum(v["errors"] for st in out["styles"].values() for v in st.values())
     assert n == 30 and errors == ep["errors"]
-
-
-def _tool(name):
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_trace_stretches_give_the_channels_onset_lag_and_the_run_after():

@@ -36,12 +36,11 @@ def trace_episode(agent_ref: str, suite: str, index: int, models=None, max_steps
         a = agent.act(o)
         o, r, term, trunc, info = env.step(a)
         step += 1
-        frame = env.perception._frame
         rows.append({"step": step, "t": round(step * env.cfg.sim.dt, 2),
                      "speed": round(float(env.world.ego.speed), 3),
                      "label": int(env.world.affected_by_red()),
-                     "prob": round(float(frame.get("red_p", float("nan"))), 4),
-                     "channel": int(bool(frame.get("red", False))),
+                     "prob": round(env.perception.red_light_probability(), 4),
+                     "channel": int(env.perception.red_light()),
                      "acc": round(float(a[0]), 3),
                      "red_light_event": int(any(e["type"] == "red_light"
                                                 for e in info.get("events", [])))})
@@ -82,13 +81,13 @@ def stretches(rows) -> list[dict]:
 
 def summary(tr: dict) -> dict:
     rows = tr["steps"]
-    label = np.array([r["label"] for r in rows])
-    chan = np.array([r["channel"] for r in rows])
+    label = np.array([r["label"] for r in rows], bool)
+    chan = np.array([r["channel"] for r in rows], bool)
     st = stretches(rows)
     return {k: tr[k] for k in ("agent", "suite", "episode", "town", "seed")} | {
         "steps": len(rows), "label_steps": int(label.sum()),
-        "false_on_steps": int((chan & ~label.astype(bool)).sum()),
-        "missed_steps": int((label.astype(bool) & ~chan.astype(bool)).sum()),
+        "false_on_steps": int((chan & ~label).sum()),
+        "missed_steps": int((label & ~chan).sum()),
         "red_light_events": int(sum(r["red_light_event"] for r in rows)),
         "stretches": st}
 

@@ -440,6 +440,12 @@ class Perception:
             self._frame["red_p"] = p
         return self._frame["red"]
 
+    def red_light_probability(self) -> float:
+        """The classifier's probability behind this step's `red_light` (computed once a step;
+        diagnostics, e.g. tools/redlight_trace.py)."""
+        self.red_light()
+        return self._frame["red_p"]
+
 
 def perception_of(ctx) -> Perception:
     """The env's `Perception` (an env constructed with a model-backed pipeline owns one)."""

@@ -216,6 +216,9 @@ def findings(iou4, iou2, drive) -> list[str]:
                    f"{n:.3f} vs {pn:.3f}, same seeds).")
     else:
         out.append("Road and lane channels are not needed: not run.")
+    # the fine-tuned light agents stand in for the from-scratch row when it is not run
+    ft, ft_base = ds("pred_tl_binary_finetuned"), privileged_same_seeds(
+        drive, "pred_tl_binary_finetuned", "gt_tl_binary")
     for exp, claim, good in (
             ("target_heatmap", "A target heatmap cannot replace the route (thesis DS 0.018)",
              lambda d, p: d < 0.2),
@@ -228,8 +231,6 @@ def findings(iou4, iou2, drive) -> list[str]:
             ("tl_flag_measurement", "The light flag in the measurement vector fails (thesis "
              "DS < 0.05)", lambda d, p: d < 0.1)):
         d, p = paired(exp)
-        ft, ft_base = ds("pred_tl_binary_finetuned"), privileged_same_seeds(
-            drive, "pred_tl_binary_finetuned", "gt_tl_binary")
         if d is None and exp == "pred_tl_binary" and ft is not None and ft_base is not None:
             out.append(f"{claim}: not run from scratch; fine-tuned from the ground-truth-channel "
                        f"agents, {'reproduced' if ft < ft_base else 'not reproduced'} (bevkit "

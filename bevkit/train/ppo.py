@@ -418,15 +418,21 @@ def _jsonable(cfg: PPOConfig) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
 
-def init_policy(policy, init: str, obs: str, ppo: PPOConfig) -> dict:
-    """Copy a frozen agent's weights into `policy` (``--init``: fine-tuning). The agent must
-    have been trained with a pipeline whose channels mean the same as `obs` (e.g. gt_tl_binary
-    for pred_tl_binary), at the same preset, with the same network. -> the record of the init."""
+def load_init_agent(init: str, obs: str, ppo: PPOConfig):
+    """The frozen agent ``--init`` starts from (fine-tuning), checked before anything is built
+    or written: it must have been trained with a pipeline whose channels mean the same as
+    `obs` (e.g. gt_tl_binary for pred_tl_binary) and at the same preset."""
     from bevkit.agents import load_agent
     agent = load_agent(init, obs=obs)
     if agent.preset != ppo.preset:
         raise BevkitError(f"--init agent '{agent.name}' was trained at preset '{agent.preset}', "
                           f"this run is '{ppo.preset}'; use an agent of the same preset")
+    return agent
+
+
+def init_policy(policy, agent, init: str) -> dict:
+    """Copy the `load_init_agent` agent's weights into `policy`, whose network must be the
+    same. -> the record of the init."""
     if agent.policy.spec() != policy.spec():
         raise BevkitError(f"--init agent '{agent.name}' has another network "
                           f"({agent.policy.spec()}) than this run builds ({policy.spec()}); "
@@ -453,6 +459,13 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
 
     env_preset = env_preset or ppo.preset
     out = Path(out)
+    ckpt = out / "last.pt"
+    if init is not None and ppo.bc_steps > 0:
+        raise BevkitError(f"--init starts from a trained driver, so there is no imitation warm "
+                          f"start: drop --hp bc_steps={ppo.bc_steps} (it defaults to 0 with "
+                          f"--init)")
+    # a fresh fine-tuning run: its agent is loaded and checked before anything is written
+    init_agent = load_init_agent(init, obs, ppo) if init and not ckpt.exists() else None
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, ppo.torch_threads))
     torch.manual_seed(seed)
@@ -468,13 +481,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     policy = RoachPolicy(C, H, M, ignore_controls=ppo.policy_ignore_controls)
     opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
 
-    if init is not None and ppo.bc_steps > 0:
-        raise BevkitError(f"--init starts from a trained driver, so there is no imitation warm "
-                          f"start: drop --hp bc_steps={ppo.bc_steps} (it defaults to 0 with "
-                          f"--init)")
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
              "episodes": 0, "resumes": 0, "curve": [], "evals": []}
-    ckpt = out / "last.pt"
     if ckpt.exists():
         from bevkit.models.checkpoint import load_checkpoint
         saved = load_checkpoint(ckpt, "delete it to start the run over")
@@ -504,8 +512,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         torch.set_rng_state(saved["torch_rng"])
         print(f"resuming {out} at step {state['global_step']} (update {state['update']})",
               flush=True)
-    elif init is not None:
-        state["init"] = init_policy(policy, init, obs, ppo)
+    elif init_agent is not None:
+        state["init"] = init_policy(policy, init_agent, init)
     for g in opt.param_groups:
         g["lr"] = state["lr"]
 
@@ -779,8 +787,6 @@ def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int |
     Pipeline(obs).check_available()
     changes = parse_hyperparameters(hyperparameters)
     if init is not None:
-        from bevkit.agents import load_agent
-        load_agent(init, obs=obs)          # a missing or incompatible agent fails here
         changes.setdefault("bc_steps", 0)
     ppo = get_ppo_config(preset, total_steps=total_steps, max_minutes=max_minutes, **changes)
     os.environ.setdefault("OMP_NUM_THREADS", str(ppo.torch_threads))
