@@ -215,6 +215,7 @@ def cmd_train_supervised(args) -> int:
                 "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
+                "hold_s": args.hold_s,
                 "out": args.out}        # a resume keeps the cameras the run records
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
@@ -259,6 +260,17 @@ def _crops(items):
                               "(e.g. cam_front:0.375,0.125,0.5,0.5), or 'none'")
         out.append([cam.strip(), *vals])
     return out
+
+
+def _holds(text):
+    """``"0.3,0.5"`` -> [0.3, 0.5] (seconds, >= 0)."""
+    try:
+        vals = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        vals = []
+    if not vals or min(vals) < 0:
+        raise argparse.ArgumentTypeError(f"'{text}': give holds in seconds >= 0, e.g. 0.3,0.5")
+    return vals
 
 
 def _classes(text):
@@ -423,6 +435,10 @@ def build_parser() -> argparse.ArgumentParser:
                            help="make the calibrated threshold the decision threshold of the "
                                 "closed loop (default: 0.5; the calibration is recorded either "
                                 "way; docs/perception.md)")
+            p.add_argument("--hold-s", type=_non_negative(float), metavar="S",
+                           help="the closed loop holds a red decision S seconds after the "
+                                "classifier's last red frame (default 0, or what the run "
+                                "records; on a finished run it only rewrites best.json)")
         p.add_argument("--steps", type=_positive(int),
                        help="optimiser steps (default: the preset's)")
         p.add_argument("--minutes", type=_non_negative(float),
@@ -456,6 +472,10 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "route":
             p.add_argument("--masks-from", metavar="SIMPLEBEV_RUN",
                            help="feed the route model SimpleBEV road/lane predictions")
+        if name == "redlight":
+            p.add_argument("--hold-s", type=_holds, metavar="S[,S...]",
+                           help="also report the closed-loop decision held S seconds after each "
+                                "red frame, per episode (default: the run's hold_s, if any)")
         p.add_argument("--json", action="store_true")
         p.set_defaults(func=cmd_eval_supervised)
     p = ev.add_parser("drive", help="closed-loop DS/RC/IS of a frozen agent on a suite")

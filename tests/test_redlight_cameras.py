@@ -163,6 +163,105 @@ def test_apply_calibrated_threshold_makes_it_the_decision_threshold(data, tmp_pa
 
 
 # -------------------------------------------------------------------------------------------------
+# the hold: a red decision kept for a few frames after the last red one
+# -------------------------------------------------------------------------------------------------
+def test_a_hold_bridges_gaps_up_to_its_frames_and_ends_that_many_after_the_last_red():
+    raw = [0, 1, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 0]
+    assert rl.held(raw, 0).tolist() == [bool(x) for x in raw]
+    assert rl.held(raw, 2).astype(int).tolist() == [0, 1, 1, 1, 1, 1, 1, 0, 1, 1, 1, 0, 0]
+    assert rl.held(raw, 3).astype(int).tolist() == [0] + [1] * 11 + [0]
+    h = rl.HeldDecision(1)
+    assert [h(x) for x in (1, 0, 0)] == [True, True, False]
+    h.reset()
+    assert h(False) is False                         # a new episode starts with no red
+    assert rl.hold_steps(0.5, 0.1) == 5 and rl.hold_steps(0.0, 0.1) == 0
+    assert rl.hold_steps(0.24, 0.1) == 2
+    with pytest.raises(BevkitError, match="hold must be >= 0"):
+        rl.hold_steps(-0.1, 0.1)
+
+
+@pytest.fixture(scope="module")
+def held_run(run2, data, tmp_path_factory):
+    """run2 with ``--hold-s 0.2`` set after training: only best.json changes."""
+    out = tmp_path_factory.mktemp("rlheld") / "held"
+    shutil.copytree(run2, out)
+    before = (out / "best.pt").read_bytes()
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 6, "--hold-s", 0.2)
+    assert (out / "best.pt").read_bytes() == before
+    return out
+
+
+def test_hold_set_on_a_finished_run_is_recorded_and_kept_on_resume(held_run, run2):
+    rec = json.loads((held_run / "best.json").read_text())
+    was = json.loads((run2 / "best.json").read_text())
+    assert rec["hold_s"] == 0.2 and T.hold_of(rec) == 0.2 and T.hold_of(was) == 0.0
+    assert rec["threshold"] == was["threshold"] and rec["step"] == was["step"]
+    assert T.task_and_config("tiny", out=held_run)[0].hold_s == 0.2
+    assert T.task_and_config("tiny", out=held_run, hold_s=0.0)[0].hold_s == 0.0
+
+
+def test_a_negative_hold_is_refused_before_anything_is_written(data, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["train", "redlight", "--data", str(data), "--out", str(tmp_path / "neg"),
+              "--hold-s", "-0.5"])
+    assert e.value.code == 2 and not (tmp_path / "neg").exists()
+    assert "-0.5" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "redlight", "--ckpt", "x", "--data", str(data), "--hold-s", "0.2,-1"])
+
+
+class _World:
+    dt = 0.1
+
+
+def test_the_closed_loop_holds_red_for_the_checkpoints_hold(held_run, run2):
+    """hold_s 0.2 at dt 0.1: red stays on 2 frames after the last raw red; a new episode
+    (another world) starts with none."""
+    from bevkit.env import perception as P
+    per = P.Perception(["redlight"], get_config("tiny"), {"redlight": str(held_run)})
+    assert per.rl_hold_s == 0.2 and per.describe()["redlight"]["hold_s"] == 0.2
+    img = P.encode_camera(np.zeros((160, 320, 3), np.uint8))
+
+    def step(world, red):
+        per.new_frame(world, None)
+        per._frame["jpeg"] = {c: img for c in ("cam_front", "cam_right")}
+        per.rl_threshold = 0.0 if red else 1.1         # force the raw decision
+        return per.red_light_raw(), per.red_light()
+
+    w = _World()
+    got = [step(w, r) for r in (0, 1, 0, 0, 0, 1)]
+    assert got == [(False, False), (True, True), (False, True), (False, True), (False, False),
+                   (True, True)]
+    assert step(_World(), 0) == (False, False)       # a new episode: the hold is gone
+    plain = P.Perception(["redlight"], get_config("tiny"), {"redlight": str(run2)})
+    assert plain.rl_hold_s == 0.0
+
+
+def test_eval_reports_the_decision_held_over_each_episode(held_run, data, tmp_path, capsys):
+    capsys.readouterr()
+    _cli("eval", "redlight", "--ckpt", held_run, "--data", data, "--json", "--threads", 1,
+         "--out", tmp_path, "--examples", 0, "--hold-s", "0,0.2,1")
+    res = json.loads(capsys.readouterr().out)
+    assert res["closed_loop_hold_s"] == 0.2
+    none, short, long = res["held"]
+    assert (none["steps"], short["steps"], long["steps"]) == (0, 2, 10)
+    assert none["styles"]["all"]["confusion"] == res["styles"]["all"]["confusion"]
+    # a hold only turns frames red: predicted positives never fall, and rise with the hold
+    pos = [sum(h["styles"]["all"]["confusion"][r][1] for r in (0, 1)) for h in res["held"]]
+    assert pos[0] <= pos[1] <= pos[2]
+    md = (tmp_path / "redlight_val.md").read_text()
+    assert "red held 0.2 s (2 frames) after each red frame, each episode's frames in order "            "(the closed loop)" in md
+    # the checkpoint's own hold is the default; a frame subset cannot be held
+    _cli("eval", "redlight", "--ckpt", held_run, "--data", data, "--json", "--threads", 1,
+         "--out", tmp_path, "--examples", 0)
+    assert [h["hold_s"] for h in json.loads(capsys.readouterr().out)["held"]] == [0.2]
+    assert main(["eval", "redlight", "--ckpt", str(held_run), "--data", str(data),
+                 "--frames", "10", "--hold-s", "0.2", "--out", str(tmp_path)]) == 2
+    assert "drop --frames" in capsys.readouterr().err
+
+
+# -------------------------------------------------------------------------------------------------
 # older front-only checkpoints, resume, refusals
 # -------------------------------------------------------------------------------------------------
 def test_committed_two_camera_checkpoint_loads_and_evaluates(data, tmp_path, capsys):
@@ -179,6 +278,9 @@ def test_committed_two_camera_checkpoint_loads_and_evaluates(data, tmp_path, cap
     from bevkit.env import perception as P
     per = P.Perception(["redlight"], get_config("cpu"), {"redlight": str(ckpt)})
     assert per.rig.names == ("cam_front", "cam_right") and per.rl_threshold == T.threshold_of(rec)
+    assert per.rl_hold_s == T.hold_of(rec) == 0.5           # the committed decision rule
+    assert res["closed_loop_hold_s"] == 0.5 and res["held"] == []    # a subset is not held
+    assert "measure it over whole episodes" in res["table"]
 
 
 def test_a_front_only_run_from_before_the_cameras_field_resumes_front_only(data, tmp_path):
@@ -308,7 +410,9 @@ def test_trace_runs_a_suite_episode_with_the_classifier_in_the_loop(run2, tmp_pa
     assert [r["step"] for r in tr["steps"]] == [1, 2, 3, 4]
     for r in tr["steps"]:
         assert 0.0 <= r["prob"] <= 1.0 and r["channel"] == int(r["prob"] >= 0.5)
+        assert r["raw"] == r["channel"]                # no hold recorded: the raw decision
         assert r["label"] in (0, 1)
+    assert tr["hold_s"] == 0.0
 
 
 # -------------------------------------------------------------------------------------------------

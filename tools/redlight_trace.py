@@ -1,7 +1,8 @@
 """Where the predicted light channel fails in the closed loop (issue 8 diagnosis): one suite
 episode driven with ``--obs pred_tl_binary``, step by step, the simulator's red-light label
 ("affected by a red light", the stop-zone rule the dataset records) beside the classifier's
-probability.
+probability, its raw decision (``raw``: probability >= threshold) and the channel the agent
+sees (``channel``: the raw decision held for the checkpoint's ``hold_s``, the same when 0).
 
 For every stretch in which the label is on (the ego inside a red light's stop zone) it prints
 the classifier's onset lag (steps from the label's first step to the first step the channel is
@@ -41,12 +42,13 @@ def trace_episode(agent_ref: str, suite: str, index: int, models=None, max_steps
                      "label": int(env.world.affected_by_red()),
                      "prob": round(env.perception.red_light_probability(), 4),
                      "channel": int(env.perception.red_light()),
+                     "raw": int(env.perception.red_light_raw()),     # before the hold
                      "acc": round(float(a[0]), 3),
                      "red_light_event": int(any(e["type"] == "red_light"
                                                 for e in info.get("events", [])))})
         done = term or trunc
     return {"agent": agent.name, "suite": suite, "episode": index, "town": episode["town"],
-            "seed": episode["seed"], "steps": rows}
+            "seed": episode["seed"], "hold_s": env.perception.rl_hold_s, "steps": rows}
 
 
 def stretches(rows) -> list[dict]:

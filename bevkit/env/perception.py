@@ -22,7 +22,9 @@ threads is left to the caller) and, per environment step:
    next five target waypoints (ego frame, from GNSS + compass, ``world.next_targets(5)``); the
    red-light classifier on its cameras, ``(1, N, 3, H, W)`` in the checkpoint's camera order
    ("affected by a red light" when the probability >= the checkpoint's decision threshold,
-   best.json ``threshold``: 0.5 unless the run applied its calibrated one, `bevkit.train.redlight`).
+   best.json ``threshold``: 0.5 unless the run applied its calibrated one, `bevkit.train.redlight`;
+   held for best.json's ``hold_s`` seconds after the last red frame of the episode, 0 -- no
+   hold -- unless the run records one, `bevkit.models.redlight.HeldDecision`).
 
 Only what the pipeline needs is computed, once per step (a cache per frame). Wall time per
 step is recorded per stage -- ``render`` (cameras + JPEG round trip + resize), ``simplebev``,
@@ -221,6 +223,9 @@ def describe(kind: str, folder, rec: dict) -> dict:
          "dataset": rec.get("dataset"), "git_revision": rec.get("git_revision")}
     if kind == "simplebev":
         d["classes"] = list((rec.get("model_config") or {}).get("classes") or [])
+    if kind == "redlight":                       # its decision rule in the loop
+        from bevkit.train.redlight import hold_of, threshold_of
+        d["threshold"], d["hold_s"] = threshold_of(rec), hold_of(rec)
     return d
 
 
@@ -310,12 +315,15 @@ class Perception:
         else:
             rig = default_rig(self.recorded_hw[1], self.recorded_hw[0])
         if "redlight" in self.needs:
-            from bevkit.train.redlight import threshold_of
+            from bevkit.models.redlight import HeldDecision
+            from bevkit.train.redlight import hold_of, threshold_of
             rec = self.records["redlight"]
             cfg_rl = self.models["redlight"].cfg        # the checkpoint decides its cameras
             self.sizes["redlight"] = cfg_rl.camera_size   # recorded size when it crops
             self.rl_cameras = cfg_rl.cameras
             self.rl_threshold = threshold_of(rec)
+            self.rl_hold_s = hold_of(rec)
+            self._held = HeldDecision(0)         # its frames follow from each episode's dt
             missing = [c for c in self.rl_cameras if c not in rig.names]
             if missing:
                 raise _refuse("redlight", self.folders["redlight"],
@@ -365,6 +373,9 @@ class Perception:
         if world is not self._render_world:
             self._renderer = None            # a new episode: a fresh renderer, built lazily
             self._render_world = world
+            if "redlight" in self.needs:
+                from bevkit.models.redlight import HeldDecision, hold_steps
+                self._held = HeldDecision(hold_steps(self.rl_hold_s, float(world.dt)))
         self._world, self._snap = world, snap
         self._frame = {}
         self.steps += 1
@@ -426,8 +437,9 @@ class Perception:
         return out
 
     def red_light(self) -> bool:
-        """The classifier's "affected by a red light" (probability >= its checkpoint's decision
-        threshold)."""
+        """The classifier's "affected by a red light": probability >= its checkpoint's decision
+        threshold, held for the checkpoint's ``hold_s`` after the episode's last red frame
+        (called once a step: the hold counts frames)."""
         if "red" not in self._frame:
             import torch
             imgs = self.camera_images("redlight")
@@ -436,7 +448,8 @@ class Perception:
                 x = torch.from_numpy(imgs).to(self.device).float().div_(255.0)[None]
                 p = float(torch.sigmoid(self.models["redlight"](x))[0])
             self._time("redlight", t0)
-            self._frame["red"] = p >= self.rl_threshold
+            self._frame["red_raw"] = p >= self.rl_threshold
+            self._frame["red"] = self._held(self._frame["red_raw"])
             self._frame["red_p"] = p
         return self._frame["red"]
 
@@ -445,6 +458,11 @@ class Perception:
         diagnostics, e.g. tools/redlight_trace.py)."""
         self.red_light()
         return self._frame["red_p"]
+
+    def red_light_raw(self) -> bool:
+        """This step's decision before the hold (probability >= threshold)."""
+        self.red_light()
+        return self._frame["red_raw"]
 
 
 def perception_of(ctx) -> Perception:

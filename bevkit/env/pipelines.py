@@ -14,7 +14,7 @@ left to right, e.g. ``privileged``, ``no_road_lane``, ``no_road_lane+gt_tl_binar
 | `tl_flag_measurement` | drop the 4 stop-zone channels; append the red-light flag to the measurements | -4, +1 meas |
 | `pred_road_lane` | road (0) and lane (2) channels -> SimpleBEV's road and lane masks (sigmoid >= 0.5) from the 3 rendered cameras; lane is 1.0 (one lane class) | 0 |
 | `pred_route` | route channel (1) -> the route model's mask (>= 0.5) from the road/lane channels present (ground truth, or predicted after `pred_road_lane`) and the next 5 target waypoints (GNSS + compass) | 0 |
-| `pred_tl_binary` | 4 stop-zone channels -> 1 channel, all ones when the red-light classifier (the cameras its checkpoint reads) says prob >= its calibrated threshold (0.5 without one) | -3 |
+| `pred_tl_binary` | 4 stop-zone channels -> 1 channel, all ones when the red-light classifier (the cameras its checkpoint reads) says prob >= its decision threshold (0.5 unless it applies its calibrated one), held for its `hold_s` after the last red frame (0 unless it records one) | -3 |
 
 Model-backed transforms (`pred_*`) take their models from `bevkit.env.perception`: the env that
 runs the pipeline owns a `Perception` that loads the checkpoints (defaults
@@ -225,8 +225,9 @@ class PredRoute(_ModelBacked):
 
 class PredTlBinary(_ModelBacked):
     """The 4 stop-zone channels -> one channel, all ones when the red-light classifier (on the
-    cameras its checkpoint reads) gives a probability >= the checkpoint's calibrated threshold
-    (0.5 without one), like ``gt_tl_binary``."""
+    cameras its checkpoint reads) gives a probability >= the checkpoint's decision threshold,
+    held for the checkpoint's ``hold_s`` after the last red frame (`Perception.red_light`), like
+    ``gt_tl_binary``."""
 
     name = "pred_tl_binary"
     needs = "a red-light classifier checkpoint (bevkit train redlight)"

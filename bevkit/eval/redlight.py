@@ -20,6 +20,13 @@ closed loop applies it (``applied``); ``closed_loop_threshold`` is the one it us
 ``threshold``, 0.5 unless the run was trained with ``--apply-calibrated-threshold``). AUROC does
 not depend on the threshold.
 
+Hold (``holds``, default the checkpoint's ``hold_s`` when it has one; `redlight.HeldDecision`):
+the closed loop's decision at its threshold, held ``hold_s`` seconds after each red frame, over
+each episode's frames in order (frames = round(hold_s / the dataset's dt)). It needs whole
+episodes, so it is computed on the whole split only (``frames=0``). The JSON's ``held`` lists one
+entry per hold: ``hold_s``, ``steps``, ``threshold``, ``styles`` (AUROC there is of the held 0/1
+decision), ``f1``, ``f1_near``, ``f1_far``.
+
 Writes into ``--out`` (default: the run folder) ``redlight_<split>.json``, ``redlight_<split>.md``
 (one table per threshold) and ``redlight_<split>.png`` (the model's cameras side by side with
 label and score: evenly spaced frames, then misclassified ones at the threshold the closed loop
@@ -86,6 +93,15 @@ def table(result: dict) -> str:
     else:
         lines += ["", "No calibrated threshold (the checkpoint predates calibration); the closed "
                   "loop uses 0.5."]
+    for h in result.get("held") or ():
+        lines += ["", f"Threshold {h['threshold']:.2f}, red held {h['hold_s']:g} s "
+                  f"({h['steps']} frames) after each red frame, each episode's frames in order"
+                  f"{' (the closed loop)' if h['hold_s'] == result.get('closed_loop_hold_s') else ''}"
+                  ":", ""]
+        lines += _style_rows(h["styles"], auroc=False)
+    if result.get("closed_loop_hold_s") and not result.get("held"):
+        lines += ["", f"The closed loop holds red {result['closed_loop_hold_s']:g} s after each red "
+                  "frame; measure it over whole episodes (without --frames)."]
     tb = result.get("train_balance")
     if tb:
         lines += ["", f"Train split: {tb['frames']} frames, {tb['positives']} red-light "
@@ -93,8 +109,9 @@ def table(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _style_rows(styles: dict) -> list[str]:
+def _style_rows(styles: dict, auroc: bool = True) -> list[str]:
     f = (lambda v: "n/a" if v is None else f"{v:.3f}")
+    g = (f if auroc else (lambda v: "-"))
     lines = ["| lights | frames | red-light frames | accuracy | balanced acc. | precision | "
              "recall | F1 | AUROC | confusion [[tn, fp], [fn, tp]] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -106,7 +123,7 @@ def _style_rows(styles: dict) -> list[str]:
             continue
         lines.append(f"| {name} | {m['n']} | {m['n_pos']} | {f(m['accuracy'])} | "
                      f"{f(m['balanced_accuracy'])} | {f(m['precision'])} | {f(m['recall'])} | "
-                     f"{f(m['f1'])} | {f(m['auroc'])} | {m['confusion']} |")
+                     f"{f(m['f1'])} | {g(m['auroc'])} | {m['confusion']} |")
     return lines
 
 
@@ -132,8 +149,26 @@ def example_figure(rows, scale: int = 2, threshold: float = 0.5) -> np.ndarray:
     return np.concatenate([x for r in rows_img for x in (r, sep)][:-1], 0)
 
 
+def held_metrics(labels, scores, styles, episodes, threshold: float, hold_s: float,
+                 dt: float) -> dict:
+    """`per_style_metrics` of the decision ``score >= threshold`` held ``hold_s`` seconds
+    (`redlight.held`) within each episode; frames of an episode must come in order."""
+    steps = rl.hold_steps(hold_s, dt)
+    pred = np.asarray(scores, np.float64) >= threshold
+    ep = np.asarray(episodes)
+    out = np.zeros_like(pred)
+    for e in np.unique(ep):
+        m = ep == e
+        out[m] = rl.held(pred[m], steps)
+    per = per_style_metrics(labels, out.astype(np.float64), styles)
+    return {"hold_s": float(hold_s), "steps": steps, "threshold": float(threshold),
+            "styles": per, "f1": per["all"]["f1"], "f1_near": (per["near"] or {}).get("f1"),
+            "f1_far": (per["far"] or {}).get("f1")}
+
+
 def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 8,
-             examples: int = 4, out=None, device=None, progress: bool = True) -> dict:
+             examples: int = 4, out=None, device=None, progress: bool = True,
+             holds=None) -> dict:
     from bevkit.data.dataset import BevDataset, read_meta
     from bevkit.train import redlight as T
     from bevkit.train.supervised import read_record, val_subset
@@ -149,12 +184,22 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     if len(ds) == 0:
         raise BevkitError(f"{data}: the {split} split is empty")
     idx = val_subset(len(ds), frames)
+    if holds is None:
+        holds = [T.hold_of(rec)] if T.hold_of(rec) > 0 else []
+    elif frames:
+        raise BevkitError("a red hold is measured over whole episodes: drop --frames (or "
+                          "--hold-s) to evaluate it")
     style_of = {t: light_style(t) for t in set(ds.ep_town)}
     towns = [ds.ep_town[ds.locate(i)[0]] for i in idx]
     styles = np.array([style_of[t] for t in towns])
     y, s = T.score(model, ds, idx, batch_size, device, desc=f"eval redlight {folder.name}",
                    progress=progress)
     per = per_style_metrics(y, s, styles)
+    held = []
+    if holds and not frames:
+        episodes = [ds.locate(i)[0] for i in idx]
+        dt = float(meta.get("dt", 0.1))
+        held = [held_metrics(y, s, styles, episodes, T.threshold_of(rec), h, dt) for h in holds]
     calibrated = None
     calib = rec.get("calibration") or {}
     t = calib.get("threshold", rec.get("threshold"))    # older records: only ``threshold``
@@ -177,7 +222,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
             break
     result = {"ckpt": str(folder), "data": str(data), "split": split, "frames": len(idx),
               "frames_in_split": len(ds), "threshold": 0.5,
-              "closed_loop_threshold": T.threshold_of(rec), "styles": per,
+              "closed_loop_threshold": T.threshold_of(rec),
+              "closed_loop_hold_s": T.hold_of(rec), "held": held, "styles": per,
               "f1": per["all"]["f1"], "f1_near": (per["near"] or {}).get("f1"),
               "f1_far": (per["far"] or {}).get("f1"), "calibrated": calibrated,
               "towns": {t: int(sum(1 for x in towns if x == t)) for t in sorted(set(towns))},
@@ -219,8 +265,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
 def evaluate_command(args) -> dict:
     torch.set_num_threads(max(1, args.threads))
     return evaluate(args.ckpt, args.data, args.split, args.frames, args.batch_size,
-                    args.examples, args.out, args.device)
+                    args.examples, args.out, args.device, holds=getattr(args, "hold_s", None))
 
 
 __all__ = ["evaluate", "evaluate_command", "per_style_metrics", "light_style", "table",
-           "example_figure", "STYLES"]
+           "example_figure", "held_metrics", "STYLES"]

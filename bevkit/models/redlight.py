@@ -48,7 +48,8 @@ loads from disk (its 1000-class classifier is dropped because ``num_classes=1``)
 :func:`loss` is BCE with logits and ``pos_weight`` 2.0 (SPEC 11); :func:`metrics` reports
 accuracy, precision, recall, F1, AUROC, balanced accuracy and the confusion matrix from
 scikit-learn; :func:`best_threshold` is the F1-maximising decision threshold (the calibration
-of `bevkit.train.redlight`); :func:`check_compatible` refuses a checkpoint whose
+of `bevkit.train.redlight`); :class:`HeldDecision` holds a red decision for a few frames after
+the last red one (the closed loop's ``hold_s``); :func:`check_compatible` refuses a checkpoint whose
 :func:`model_spec` differs.
 """
 
@@ -378,6 +379,47 @@ def best_threshold(labels, scores) -> float:
 
 
 # -------------------------------------------------------------------------------------------------
+# the decision over time: a red held for a moment
+# -------------------------------------------------------------------------------------------------
+def hold_steps(hold_s: float, dt: float) -> int:
+    """Frames a red decision is held after the classifier's last red frame, ``round(hold_s /
+    dt)`` (0: no hold). A negative hold is refused."""
+    if hold_s < 0 or dt <= 0:
+        raise BevkitError(f"a red-light hold must be >= 0 s (got {hold_s}) at a positive step "
+                          f"(got {dt} s)")
+    return int(round(hold_s / dt))
+
+
+class HeldDecision:
+    """The red-light decision of one episode, frame by frame, with a hold: red at frame t when
+    the classifier said red at any of the frames t - steps .. t. It bridges gaps of up to
+    ``steps`` frames inside a red stretch -- a policy trained on the ground-truth channel, which
+    never flickers, takes one missing frame at the stop line as green -- at the price of ``steps``
+    frames of red after the light turns green. ``steps`` 0 is the raw decision. `reset` at each
+    episode's start."""
+
+    def __init__(self, steps: int):
+        self.steps = int(steps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.since_red = None            # frames since the last raw red; None: none yet
+
+    def __call__(self, red: bool) -> bool:
+        if red:
+            self.since_red = 0
+        elif self.since_red is not None:
+            self.since_red += 1
+        return self.since_red is not None and self.since_red <= self.steps
+
+
+def held(decisions, steps: int) -> np.ndarray:
+    """`HeldDecision` over one episode's raw decisions in frame order -> bool array."""
+    h = HeldDecision(steps)
+    return np.array([h(bool(d)) for d in np.asarray(decisions).reshape(-1)], bool)
+
+
+# -------------------------------------------------------------------------------------------------
 # checkpoint guard
 # -------------------------------------------------------------------------------------------------
 def model_spec(cfg: RedLightConfig) -> dict:
@@ -406,4 +448,5 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
-           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP"]
+           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP", "hold_steps",
+           "HeldDecision", "held"]

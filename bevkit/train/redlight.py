@@ -49,6 +49,13 @@ dense fog, which the model scores near 0) and each time cost val F1 against 0.5 
 0.664 against 0.974; `reports/cpu/redlight/README.md`). `bevkit eval redlight` reports both.
 Checkpoints from before this choice recorded the calibrated value as ``threshold`` and keep it.
 
+Hold: best.json's ``hold_s`` (``hold_s=S``, `bevkit train redlight --hold-s S`; 0 and absent:
+none) makes the closed loop keep a red decision for S seconds after the classifier's last red
+frame (`redlight.HeldDecision`, frames = round(S / dt)), so that a flicker of a few frames while
+the ego stands at the line does not read as green. It is a decision rule, like the threshold:
+set on a finished run it only rewrites best.json (with the calibration, a minute or two);
+`bevkit eval redlight` reports the metrics with it over each episode's frames in order.
+
 Class balance: red-light frames are a minority (about 13 % of the cpu dataset). When the
 dataset folder is known (``data=...``, which ``bevkit train redlight`` passes), the positives
 of the train split (less the calibration episodes) are counted from the ``red_light`` column
@@ -158,6 +165,11 @@ def threshold_of(rec: dict) -> float:
     return 0.5 if t is None else float(t)
 
 
+def hold_of(rec: dict) -> float:
+    """A checkpoint record's red hold in seconds (module docstring); 0 for older runs."""
+    return float(rec.get("hold_s") or 0.0)
+
+
 @torch.no_grad()
 def score(model, ds, indices, batch_size: int = 16, device="cpu", desc: str = "",
           progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -229,6 +241,8 @@ class RedLightTask(Task):
         self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
         self.calib_episodes = int(options.get("calib_episodes") or 0)
         self.apply_calibration = bool(options.get("apply_calibration"))
+        self.hold_s = float(options.get("hold_s") or 0.0)
+        rl.hold_steps(self.hold_s, 0.1)          # refuses a negative hold before training
         self.held_out: list[int] = []
 
     def canonical_model_config(self, d: dict) -> dict:
@@ -275,15 +289,16 @@ class RedLightTask(Task):
                "episodes": self.held_out or "all (seen in training)", "threshold": t,
                "f1": rl.metrics(y, s, t)["f1"], "f1_at_0.5": rl.metrics(y, s, 0.5)["f1"],
                "applied": self.apply_calibration}
-        rec.update(threshold=t if self.apply_calibration else 0.5, calibration=cal)
+        rec.update(threshold=t if self.apply_calibration else 0.5, calibration=cal,
+                   hold_s=self.hold_s)
         tmp = out / "best.json.tmp"              # atomic, as the loop writes it
         tmp.write_text(json.dumps(rec, indent=2, sort_keys=True, default=float))
         tmp.replace(out / "best.json")
         print(f"redlight: calibrated threshold {t:.3f} on {len(idx)} train frames "
               f"({cal['positives']} red-light): F1 {cal['f1']:.3f} (at 0.5: "
               f"{cal['f1_at_0.5']:.3f}); decision threshold {rec['threshold']:.3f}"
-              f"{'' if self.apply_calibration else ' (--apply-calibrated-threshold applies it)'}",
-              flush=True)
+              f"{'' if self.apply_calibration else ' (--apply-calibrated-threshold applies it)'}"
+              f"; hold {self.hold_s:g} s", flush=True)
 
     def dataset_kwargs(self) -> dict:
         return {"fields": ("cameras", "red_light"), "cameras": self.cfg.cameras,
@@ -387,16 +402,17 @@ def recorded_choices(out) -> dict:
     return {"cameras": list(mc.get("cameras") or ["cam_front"]),
             "crops": mc.get("crops") or [],
             "calib_episodes": int(opts.get("calib_episodes") or 0),
-            "apply_calibration": bool(opts.get("apply_calibration"))}
+            "apply_calibration": bool(opts.get("apply_calibration")),
+            "hold_s": float(opts.get("hold_s") or 0.0)}
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
                     cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
-                    out=None, **changes):
+                    hold_s=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives.
-    ``cameras``, ``crops``, ``calib_episodes`` and ``apply_calibration`` default to what the
-    run folder
+    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration`` and ``hold_s`` default to
+    what the run folder
     ``out`` records when it holds a run (so a resume keeps them), else to the preset's (the
     calibrated threshold is not applied)."""
     if preset not in PRESETS:
@@ -413,11 +429,14 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
         calib_episodes = rec.get("calib_episodes", CALIB_EPISODES[preset])
     if apply_calibration is None:
         apply_calibration = rec.get("apply_calibration", False)
+    if hold_s is None:
+        hold_s = rec.get("hold_s", 0.0)
     opts = {"data": None if data is None else str(data), "model": model,
             "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer),
-            "calib_episodes": int(calib_episodes), "apply_calibration": bool(apply_calibration)}
+            "calib_episodes": int(calib_episodes), "apply_calibration": bool(apply_calibration),
+            "hold_s": float(hold_s)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
@@ -426,4 +445,4 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
 __all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
            "CALIB_STRIDE", "class_balance", "calibration_episodes", "check_cameras",
            "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
-           "task_and_config", "threshold_of"]
+           "task_and_config", "threshold_of", "hold_of"]
