@@ -168,6 +168,10 @@ def test_a_frozen_swap_is_compared_with_the_agents_it_drives():
     assert any("classifier's channel, no fine-tuning: DS 0.540 against 0.680 with the "
                "ground-truth channel (-0.140)." in line for line in lines)
     assert same_agents_ds(drive, "pred_route_frozen", "privileged") == (None, None)
+    # a classifier whose decision the drive results record as held is named so
+    drive["pred_tl_binary_frozen"][0]["models"] = {"redlight": {"hold_s": 0.5, "threshold": 0.5}}
+    assert any("classifier's channel (the classifier's red held 0.5 s), no fine-tuning: DS "
+               "0.540" in line for line in findings(None, None, drive))
 
 
 def test_the_fine_tuned_light_row_is_compared_with_the_agents_it_started_from():

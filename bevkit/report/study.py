@@ -250,7 +250,11 @@ def findings(iou4, iou2, drive) -> list[str]:
              "classifier's channel", "the ground-truth channel")):
         f, pf = same_agents_ds(drive, exp, PAIRED[exp])
         if f is not None:
-            out.append(f"Not in the thesis: {swap}, no fine-tuning: DS {f:.3f} against "
+            holds = sorted({((r.get("models") or {}).get("redlight") or {}).get("hold_s") or 0.0
+                            for r in drive.get(exp, [])})
+            rule = (f" (the classifier's red held {', '.join(f'{h:g}' for h in holds)} s)"
+                    if any(holds) else "")
+            out.append(f"Not in the thesis: {swap}{rule}, no fine-tuning: DS {f:.3f} against "
                        f"{pf:.3f} with {own} ({f - pf:+.3f}).")
     return out
 
