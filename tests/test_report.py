@@ -156,6 +156,44 @@ def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
             f"{m:+.3f} +- {sd / 2:.3f} | roach-cpu-s0 +0.025, roach-cpu-s1 -0.100 |") in text
 
 
+def test_goals_say_met_or_missed_by_how_much_and_what_costs_the_ds(results):
+    from bevkit.report.study import goal_lines
+
+    def res(agent, ds, rc, km, **counts):
+        r = _drive(agent, ds, rc, 0.8)
+        r["mean"].update(driven_km=km, counts=counts)
+        return r
+    drive = {"privileged": [res("roach-cpu-s0", 0.80, 1.0, 10.0, collision_vehicle=10)],
+             "pred_road_lane": [res("roach-cpu-s0", 0.74, 1.0, 10.0, collision_vehicle=10)],
+             "gt_tl_binary": [res("gt-tl-binary-cpu-s0", 0.80, 1.1, 10.0, red_light=2),
+                              res("gt-tl-binary-cpu-s1", 0.90, 1.1, 10.0, red_light=1)],
+             "pred_tl_binary_frozen": [res("gt-tl-binary-cpu-s0", 0.66, 0.9, 8.0, red_light=6,
+                                           collision_vehicle=1)]}
+    lines = goal_lines(drive)
+    assert lines[0] == ("Predicted roads and lanes lose at most 0.05 DS against the privileged "
+                        "agents: predicted roads and lanes (no fine-tuning), 1 agent(s): "
+                        "**missed by 0.010** (DS 0.740 against 0.800, -0.060).")
+    assert lines[1] == "The predicted-route agent reaches DS 0.70 (thesis 0.484): not run."
+    # the frozen swap is compared with seed 0 only, the agent it drives: red lights 6 in 8 km
+    # against 2 in 10 km, vehicle collisions 1 in 8 km against none, RC 0.9 against 1.1
+    assert lines[2] == (
+        "The predicted binary light channel reaches DS 0.70 (thesis 0.659): ground-truth-"
+        "channel agents with the predicted channel (no fine-tuning; not in the thesis), 1 "
+        "agent(s): **missed by 0.040** (DS 0.660; 0.800 with the ground-truth binary light "
+        "channel, same agents; against the ground-truth binary light channel agents: red "
+        "lights 0.75 against 0.20 per km, vehicle collisions 0.12 against 0.00 per km, RC 0.900 "
+        "against 1.100).")
+    drive["pred_road_lane"][0]["mean"]["DS"] = 0.77
+    assert "**met** (DS 0.770 against 0.800, -0.030)." in goal_lines(drive)[0]
+    # the report carries the section
+    assert main(["report", "--out", str(results), "--preset", "cpu"]) == 0
+    text = (results / "README.md").read_text()
+    assert "## Goals beyond the thesis" in text
+    assert ("- The predicted-route agent reaches DS 0.70 (thesis 0.484): privileged agents with "
+            "the predicted route (no fine-tuning; not in the thesis), 1 agent(s): **met** (DS "
+            "0.700; 0.800 with the privileged expert, same agents).") in text
+
+
 def test_a_frozen_swap_is_compared_with_the_agents_it_drives():
     """gt_tl_binary has two seeds, the frozen swap only seed 0: its baseline is seed 0's DS,
     not the two seeds' mean."""

@@ -14,6 +14,11 @@ Layout of the results folder::
     dataset.json                   bevkit dataset info --json (optional)
     bench_models.json              python tools/bench_models.py --json (optional)
 
+The findings say for each thesis conclusion whether bevkit reproduces it; "Goals beyond the
+thesis" (`GOALS`) judges the issue's closed-loop goals on every experiment with results: met,
+or missed by how much, with the infraction rates and RC that differ most from the agents it is
+compared with (`what_limits`).
+
 Closed-loop rows are ``mean +- std`` over the agents (seeds) of an experiment, the std being the
 sample standard deviation over agents (ddof = 1; none with one agent), each agent's score being
 its mean over the suite's episodes -- the thesis' convention.
@@ -259,6 +264,94 @@ def findings(iou4, iou2, drive) -> list[str]:
     return out
 
 
+# the issue's goals beyond the thesis: (claim, [(experiment, baseline, frozen?)], kind, target).
+# "loss": the DS lost against the baseline at most ``target``; "ds": DS at least ``target``.
+# Every experiment with results is judged, the thesis' own row first.
+GOALS = (
+    ("Predicted roads and lanes lose at most 0.05 DS against the privileged agents",
+     (("pred_road_lane", "privileged", True),), "loss", 0.05),
+    ("The predicted-route agent reaches DS 0.70 (thesis 0.484)",
+     (("pred_route", "privileged", False), ("pred_route_frozen", "privileged", True)),
+     "ds", 0.70),
+    ("The predicted binary light channel reaches DS 0.70 (thesis 0.659)",
+     (("pred_tl_binary", "gt_tl_binary", False),
+      ("pred_tl_binary_finetuned", "gt_tl_binary", False),
+      ("pred_tl_binary_frozen", "gt_tl_binary", True)), "ds", 0.70),
+)
+INFRACTION_NAMES = {"collision_pedestrian": "pedestrian collisions",
+                    "collision_vehicle": "vehicle collisions",
+                    "collision_static": "static collisions", "red_light": "red lights",
+                    "route_deviation": "route deviations", "blocked": "blocked ends"}
+
+
+def baseline_rows(drive: dict, exp: str, base: str, frozen: bool) -> list[dict]:
+    """``base``'s results paired with ``exp``'s: the very agents for a frozen swap, else the
+    agents of the same seeds."""
+    if frozen:
+        names = {r.get("agent") for r in drive.get(exp, [])}
+        return [r for r in drive.get(base, []) if r.get("agent") in names]
+    seeds = {agent_seed(r) for r in drive.get(exp, [])} - {None}
+    return [r for r in drive.get(base, []) if agent_seed(r) in seeds]
+
+
+def pooled_rates(rows: list[dict]) -> dict | None:
+    """Infractions per km over all episodes of ``rows`` (counts and km summed), and the mean
+    RC; None when the results carry no counts."""
+    km = sum(float(r["mean"].get("driven_km") or 0.0) for r in rows)
+    if not rows or km <= 0 or any("counts" not in r["mean"] for r in rows):
+        return None
+    rates = {k: sum(r["mean"]["counts"].get(k, 0) for r in rows) / km for k in INFRACTION_NAMES}
+    return {"per_km": rates, "RC": mean_std([r["mean"]["RC"] for r in rows])[0]}
+
+
+def what_limits(drive: dict, exp: str, base: str, frozen: bool) -> str:
+    """The measured differences from the baseline that cost DS: the infraction rates that rose
+    (more than 0.05 per km, the two largest) and a lower RC (by more than 0.05)."""
+    a = pooled_rates(drive.get(exp, []))
+    b = pooled_rates(baseline_rows(drive, exp, base, frozen))
+    if a is None or b is None:
+        return ""
+    rise = sorted(((a["per_km"][k] - b["per_km"][k], k) for k in INFRACTION_NAMES), reverse=True)
+    parts = [f"{INFRACTION_NAMES[k]} {a['per_km'][k]:.2f} against {b['per_km'][k]:.2f} per km"
+             for d, k in rise[:2] if d > 0.05]
+    if a["RC"] < b["RC"] - 0.05:
+        parts.append(f"RC {a['RC']:.3f} against {b['RC']:.3f}")
+    label = EXPERIMENTS[base][0]
+    return (f"; against the {label} agents: " + ", ".join(parts)) if parts else ""
+
+
+def goal_lines(drive: dict) -> list[str]:
+    """One line per goal and experiment: met, or missed by how much and what it costs."""
+    out = []
+    for claim, candidates, kind, target in GOALS:
+        judged = False
+        for exp, base, frozen in candidates:
+            rows = drive.get(exp, [])
+            if not rows:
+                continue
+            judged = True
+            ds = mean_std([r["mean"]["DS"] for r in rows])[0]
+            b_rows = baseline_rows(drive, exp, base, frozen)
+            b = mean_std([r["mean"]["DS"] for r in b_rows])[0] if b_rows else None
+            if kind == "loss":
+                if b is None:
+                    out.append(f"{claim}: {EXPERIMENTS[exp][0]}: DS {ds:.3f}, no baseline run.")
+                    continue
+                gap = (b - ds) - target
+                got = f"DS {ds:.3f} against {b:.3f}, {ds - b:+.3f}"
+            else:
+                gap = target - ds
+                got = f"DS {ds:.3f}" + ("" if b is None else f"; {b:.3f} with the "
+                                        f"{EXPERIMENTS[base][0]}, same {'agents' if frozen else 'seeds'}")
+            verdict = "met" if gap <= 0 else f"missed by {gap:.3f}"
+            why = "" if gap <= 0 else what_limits(drive, exp, base, frozen)
+            out.append(f"{claim}: {EXPERIMENTS[exp][0]}, {len(rows)} agent(s): **{verdict}** "
+                       f"({got}{why}).")
+        if not judged:
+            out.append(f"{claim}: not run.")
+    return out
+
+
 def same_agents_ds(drive: dict, exp: str, base: str) -> tuple[float | None, float | None]:
     """Mean DS of ``exp`` and of ``base`` over the agents both drove: a frozen swap's own
     baseline (the mean over all of ``base``'s agents would mix in agents never swapped)."""
@@ -355,6 +448,11 @@ def write_report(root: Path, preset: str = "cpu") -> str:
              "thesis' numbers are beside them. `not run` means no result file was found.", "",
              "## Findings", ""]
     parts += [f"- {line}" for line in findings(iou4, iou2, drive)]
+    parts += ["", "## Goals beyond the thesis", "",
+              "Each goal judged on every experiment that has results; where one is missed, by "
+              "how much, and the infraction rates (pooled over the agents' episodes) and RC that "
+              "differ most from the agents it is compared with.", ""]
+    parts += [f"- {line}" for line in goal_lines(drive)]
     parts += ["", "## Perception (offline, validation split)", "",
               iou_table(iou4, THESIS_41, "Table 4.1: SimpleBEV, 4 classes"),
               iou_table(iou2, THESIS_42, "Table 4.2: SimpleBEV, 2 classes")]
