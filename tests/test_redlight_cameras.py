@@ -418,17 +418,24 @@ def test_trace_runs_a_suite_episode_with_the_classifier_in_the_loop(run2, tmp_pa
 # -------------------------------------------------------------------------------------------------
 # full-resolution crops (the cpu preset's far-side light box)
 # -------------------------------------------------------------------------------------------------
-def test_a_crop_is_the_recorded_pixels_of_its_box_at_one_to_one():
+def test_a_crop_is_the_recorded_pixels_of_its_box_resized_to_the_input():
     torch.manual_seed(0)
     cfg = rl.preset_config("cpu")
     assert cfg.crops == (rl.FAR_LIGHT_CROP,) and cfg.n_views == 3
     assert cfg.camera_size == (320, 160)           # the recorded size: the crop needs it
     assert rl.preset_config("cpu", crops=()).camera_size == (160, 80)
-    model = rl.RedLightClassifier(cfg).eval()
     x = torch.rand(2, 2, 3, 160, 320)
+    # sessions 8-9's box (0.375, 0.125, 0.5, 0.5) of 320x160 is x 120-280, y 20-100: exactly
+    # 160x80, so the view is those pixels
+    one = rl.RedLightClassifier(rl.preset_config("cpu", crops=(rl.FAR_LIGHT_CROP_1TO1,))).eval()
+    views = one.preprocess(x).view(2, 3, 3, 80, 160)
+    assert torch.equal(views[:, 2], (x[:, 0, :, 20:100, 120:280] - one.mean) / one.std)
+    # the preset's (0.5, 0.2, 0.3, 0.3) is x 160-256, y 32-80 (96x48), magnified 5/3
+    model = rl.RedLightClassifier(cfg).eval()
     views = model.preprocess(x).view(2, 3, 3, 80, 160)
-    # the box (0.375, 0.125, 0.5, 0.5) of 320x160 is x 120-280, y 20-100: exactly 160x80
-    assert torch.equal(views[:, 2], (x[:, 0, :, 20:100, 120:280] - model.mean) / model.std)
+    up = torch.nn.functional.interpolate(x[:, 0, :, 32:80, 160:256], size=(80, 160),
+                                         mode="bilinear", align_corners=False)
+    assert torch.allclose(views[:, 2], (up - model.mean) / model.std)
     whole = torch.nn.functional.interpolate(x[:, 1], size=(80, 160), mode="bilinear",
                                             align_corners=False, antialias=True)
     assert torch.allclose(views[:, 1], (whole - model.mean) / model.std)

@@ -245,7 +245,7 @@ def test_near_side_lamps_seen_from_the_stop_line(name):
 
 @pytest.mark.parametrize("name", ["Town03", "Town04", "Town05", "Town06"])
 def test_far_side_lamp_lies_in_the_red_light_crop(name):
-    """The cpu red-light classifier's full-resolution crop (`FAR_LIGHT_CROP`) holds the ego's
+    """The cpu red-light classifier's far-side crop (`FAR_LIGHT_CROP`) holds the ego's
     own far-side lamp from anywhere in the stop zone (the centre 0-8 m before the line): every
     red lamp pixel of the front camera falls inside the box, and there are at least 6 of them
     (3-4 px wide at 320x160, about 1.5 px in the 160x80 whole-image view)."""

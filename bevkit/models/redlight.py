@@ -30,8 +30,8 @@ Presets (input H x W):
 Crops (``crops``, the cpu preset since session 8): extra views cut from a camera at the recorded
 320x160, ``(camera, x0, y0, w, h)`` in fractions of the image, each resized to the model input
 and fed through the same backbone; their features follow the cameras' in the head. The cpu box
-(`FAR_LIGHT_CROP`) holds the ego's own far-side light at 1:1, which the 160x80 whole-camera view
-shrinks to about 1.5 px. A model with crops takes its cameras at the recorded size
+(`FAR_LIGHT_CROP`) holds the ego's own far-side light magnified 5/3 (1:1 in sessions 8-9,
+`FAR_LIGHT_CROP_1TO1`), which the 160x80 whole-camera view shrinks to about 1.5 px. A model with crops takes its cameras at the recorded size
 (``RedLightConfig.camera_size``) and resizes the whole views itself.
 
 Cameras: ``paper`` reads ``cam_front`` (the thesis' input); ``cpu`` and ``tiny`` read
@@ -173,11 +173,14 @@ def _paper(**kw) -> RedLightConfig:
 
 
 FRONT_RIGHT = ("cam_front", "cam_right")
-# The far-side light seen from its stop zone, full resolution: the ego's own lamp is 3-4 px
-# wide in the recorded 320x160 front image (x 166-236, y 50-67 over Town03-06, 0-8 m before
-# the line) and ~1.5 px in the 160x80 view, less than the crossing road's lamps beside the ego;
-# this box keeps it at 1:1 (160x80 px of the recorded image, azimuth about -2..+32 deg)
-FAR_LIGHT_CROP = ("cam_front", 0.375, 0.125, 0.5, 0.5)
+# The far-side light seen from its stop zone, magnified: the ego's own lamp is 3-4 px wide in
+# the recorded 320x160 front image (x 167-249, y 46-67 over all far-side lights of Town03-06,
+# 0-8 m before the line) and ~1.5 px in the 160x80 view, less than the crossing road's lamps
+# beside the ego. This box, 96x48 px of the recorded image (x 160-256, y 32-80), goes in at 5/3,
+# the lamp 5-7 px wide (session 10). Sessions 8-9 cut the 1:1 box, which checkpoints of that
+# time record and keep.
+FAR_LIGHT_CROP = ("cam_front", 0.5, 0.2, 0.3, 0.3)
+FAR_LIGHT_CROP_1TO1 = ("cam_front", 0.375, 0.125, 0.5, 0.5)
 
 
 def _cpu(**kw) -> RedLightConfig:
@@ -448,5 +451,6 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
-           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP", "hold_steps",
+           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP", "FAR_LIGHT_CROP_1TO1",
+           "hold_steps",
            "HeldDecision", "held"]
