@@ -251,7 +251,8 @@ def test_eval_reports_the_decision_held_over_each_episode(held_run, data, tmp_pa
     pos = [sum(h["styles"]["all"]["confusion"][r][1] for r in (0, 1)) for h in res["held"]]
     assert pos[0] <= pos[1] <= pos[2]
     md = (tmp_path / "redlight_val.md").read_text()
-    assert "red held 0.2 s (2 frames) after each red frame, each episode's frames in order "            "(the closed loop)" in md
+    assert ("red held 0.2 s (2 frames) after each red frame, each episode's frames in order "
+            "(the closed loop)") in md
     # the checkpoint's own hold is the default; a frame subset cannot be held
     _cli("eval", "redlight", "--ckpt", held_run, "--data", data, "--json", "--threads", 1,
          "--out", tmp_path, "--examples", 0)

@@ -94,14 +94,14 @@ def table(result: dict) -> str:
         lines += ["", "No calibrated threshold (the checkpoint predates calibration); the closed "
                   "loop uses 0.5."]
     for h in result.get("held") or ():
+        ours = h["hold_s"] == result.get("closed_loop_hold_s")
         lines += ["", f"Threshold {h['threshold']:.2f}, red held {h['hold_s']:g} s "
                   f"({h['steps']} frames) after each red frame, each episode's frames in order"
-                  f"{' (the closed loop)' if h['hold_s'] == result.get('closed_loop_hold_s') else ''}"
-                  ":", ""]
+                  f"{' (the closed loop)' if ours else ''}:", ""]
         lines += _style_rows(h["styles"], auroc=False)
     if result.get("closed_loop_hold_s") and not result.get("held"):
-        lines += ["", f"The closed loop holds red {result['closed_loop_hold_s']:g} s after each red "
-                  "frame; measure it over whole episodes (without --frames)."]
+        lines += ["", f"The closed loop holds red {result['closed_loop_hold_s']:g} s after each "
+                  "red frame; measure it over whole episodes (without --frames)."]
     tb = result.get("train_balance")
     if tb:
         lines += ["", f"Train split: {tb['frames']} frames, {tb['positives']} red-light "

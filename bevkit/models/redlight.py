@@ -31,8 +31,9 @@ Crops (``crops``, the cpu preset since session 8): extra views cut from a camera
 320x160, ``(camera, x0, y0, w, h)`` in fractions of the image, each resized to the model input
 and fed through the same backbone; their features follow the cameras' in the head. The cpu box
 (`FAR_LIGHT_CROP`) holds the ego's own far-side light magnified 5/3 (1:1 in sessions 8-9,
-`FAR_LIGHT_CROP_1TO1`), which the 160x80 whole-camera view shrinks to about 1.5 px. A model with crops takes its cameras at the recorded size
-(``RedLightConfig.camera_size``) and resizes the whole views itself.
+`FAR_LIGHT_CROP_1TO1`), which the 160x80 whole-camera view shrinks to about 1.5 px. A model
+with crops takes its cameras at the recorded size (``RedLightConfig.camera_size``) and resizes
+the whole views itself.
 
 Cameras: ``paper`` reads ``cam_front`` (the thesis' input); ``cpu`` and ``tiny`` read
 ``cam_front`` and ``cam_right``, which ``--cameras cam_front,cam_right`` selects at any preset: a
@@ -451,6 +452,6 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
-           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP", "FAR_LIGHT_CROP_1TO1",
-           "hold_steps",
+           "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP",
+           "FAR_LIGHT_CROP_1TO1", "hold_steps",
            "HeldDecision", "held"]

@@ -341,8 +341,9 @@ def goal_lines(drive: dict) -> list[str]:
                 got = f"DS {ds:.3f} against {b:.3f}, {ds - b:+.3f}"
             else:
                 gap = target - ds
+                same = "agents" if frozen else "seeds"
                 got = f"DS {ds:.3f}" + ("" if b is None else f"; {b:.3f} with the "
-                                        f"{EXPERIMENTS[base][0]}, same {'agents' if frozen else 'seeds'}")
+                                        f"{EXPERIMENTS[base][0]}, same {same}")
             verdict = "met" if gap <= 0 else f"missed by {gap:.3f}"
             why = "" if gap <= 0 else what_limits(drive, exp, base, frozen)
             out.append(f"{claim}: {EXPERIMENTS[exp][0]}, {len(rows)} agent(s): **{verdict}** "
