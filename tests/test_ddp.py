@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -72,9 +73,15 @@ def _env():
     return {**env, "OMP_NUM_THREADS": "1"}
 
 
-def _cmd(*argv, timeout=180):
+# gloo's known abort at process exit (docs/ddp.md): a rank that has finished its work dies in
+# std::terminate while the process group's threads are torn down
+GLOO_EXIT_ABORT = "terminate called without an active exception"
+
+
+def _cmd(*argv, timeout=180, retry_exit_abort=None):
     """Run argv in its own session; on a timeout kill the whole session (torchrun's workers
-    included) and fail."""
+    included) and fail. ``retry_exit_abort``: a callable that clears the run's outputs; when
+    the run fails with gloo's exit abort it is called and the run made once more."""
     p = subprocess.Popen([str(a) for a in argv], env=_env(), stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -83,6 +90,9 @@ def _cmd(*argv, timeout=180):
         os.killpg(p.pid, signal.SIGKILL)
         out, err = p.communicate()
         pytest.fail(f"{' '.join(map(str, argv))} took over {timeout} s:\n{err[-3000:]}")
+    if p.returncode != 0 and retry_exit_abort is not None and GLOO_EXIT_ABORT in out + err:
+        retry_exit_abort()
+        return _cmd(*argv, timeout=timeout)
     if p.returncode != 0:
         pytest.fail(f"{' '.join(map(str, argv))} exited {p.returncode}:\n{out[-3000:]}\n"
                     f"{err[-3000:]}")
@@ -107,7 +117,12 @@ def runs(data, tmp_path_factory):
             ("single", [sys.executable], PER_RANK * WORLD)):
         rec = base / f"{name}-record"
         rec.mkdir()
-        _cmd(*launch, worker, data, base / name, rec, batch)
+
+        def clear(name=name, rec=rec):
+            for d in (base / name, base / f"{name}-whole", rec):
+                shutil.rmtree(d, ignore_errors=True)
+            rec.mkdir()
+        _cmd(*launch, worker, data, base / name, rec, batch, retry_exit_abort=clear)
         out[name] = (base / name, rec)
     return out
 
@@ -223,7 +238,8 @@ def test_cli_train_runs_under_torchrun(data, tmp_path):
     out = tmp_path / "route"
     stdout = _cmd(sys.executable, "-m", "torch.distributed.run", "--standalone",
                   "--nproc_per_node", 2, "-m", "bevkit.cli", "train", "route", "--data", data,
-                  "--preset", "tiny", "--steps", 3, "--threads", 1, "--quiet", "--out", out)
+                  "--preset", "tiny", "--steps", 3, "--threads", 1, "--quiet", "--out", out,
+                  retry_exit_abort=lambda: shutil.rmtree(out, ignore_errors=True))
     lines = [json.loads(x) for x in stdout.splitlines() if x.startswith("{")]
     assert len(lines) == 1 and lines[0]["step"] == 3 and lines[0]["processes"] == 2
     assert json.loads((out / "train.json").read_text())["batch"]["global"] == 8
