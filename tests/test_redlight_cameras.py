@@ -212,7 +212,7 @@ def test_a_negative_hold_is_refused_before_anything_is_written(data, tmp_path, c
 
 
 class _World:
-    dt = 0.1
+    """A stand-in world: the hold only needs to tell one episode's world from the next."""
 
 
 def test_the_closed_loop_holds_red_for_the_checkpoints_hold(held_run, run2):

@@ -315,7 +315,7 @@ class Perception:
         else:
             rig = default_rig(self.recorded_hw[1], self.recorded_hw[0])
         if "redlight" in self.needs:
-            from bevkit.models.redlight import HeldDecision
+            from bevkit.models.redlight import HeldDecision, hold_steps
             from bevkit.train.redlight import hold_of, threshold_of
             rec = self.records["redlight"]
             cfg_rl = self.models["redlight"].cfg        # the checkpoint decides its cameras
@@ -323,7 +323,7 @@ class Perception:
             self.rl_cameras = cfg_rl.cameras
             self.rl_threshold = threshold_of(rec)
             self.rl_hold_s = hold_of(rec)
-            self._held = HeldDecision(0)         # its frames follow from each episode's dt
+            self._held = HeldDecision(hold_steps(self.rl_hold_s, cfg.sim.dt))   # reset per episode
             missing = [c for c in self.rl_cameras if c not in rig.names]
             if missing:
                 raise _refuse("redlight", self.folders["redlight"],
@@ -374,8 +374,7 @@ class Perception:
             self._renderer = None            # a new episode: a fresh renderer, built lazily
             self._render_world = world
             if "redlight" in self.needs:
-                from bevkit.models.redlight import HeldDecision, hold_steps
-                self._held = HeldDecision(hold_steps(self.rl_hold_s, float(world.dt)))
+                self._held.reset()
         self._world, self._snap = world, snap
         self._frame = {}
         self.steps += 1

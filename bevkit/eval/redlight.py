@@ -190,14 +190,14 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
         raise BevkitError("a red hold is measured over whole episodes: drop --frames (or "
                           "--hold-s) to evaluate it")
     style_of = {t: light_style(t) for t in set(ds.ep_town)}
-    towns = [ds.ep_town[ds.locate(i)[0]] for i in idx]
+    episodes = [ds.locate(i)[0] for i in idx]
+    towns = [ds.ep_town[e] for e in episodes]
     styles = np.array([style_of[t] for t in towns])
     y, s = T.score(model, ds, idx, batch_size, device, desc=f"eval redlight {folder.name}",
                    progress=progress)
     per = per_style_metrics(y, s, styles)
     held = []
     if holds and not frames:
-        episodes = [ds.locate(i)[0] for i in idx]
         dt = float(meta.get("dt", 0.1))
         held = [held_metrics(y, s, styles, episodes, T.threshold_of(rec), h, dt) for h in holds]
     calibrated = None

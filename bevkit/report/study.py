@@ -152,8 +152,7 @@ def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> fl
     """Mean DS of the privileged agents (or ``base``'s) with the seeds that experiment ``exp``
     has: the paired baseline (seeds differ by about 0.1 DS, more than some effects measured
     against them)."""
-    seeds = {agent_seed(r) for r in drive.get(exp, [])}
-    rows = [r for r in drive.get(base, []) if agent_seed(r) in seeds - {None}]
+    rows = baseline_rows(drive, exp, base, frozen=False)
     return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
 
 
