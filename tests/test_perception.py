@@ -258,3 +258,34 @@ def test_eval_drive_reports_models_and_perception_latency(models, tmp_path, monk
     with pytest.raises(BevkitError, match="does not exist"):
         drive.evaluate(str(tmp_path / "agent"), "endless-tiny", obs="pred_road_lane",
                        models={"simplebev": str(tmp_path / "none")}, progress=False)
+
+
+def test_ppo_run_records_its_perception_models_and_refuses_others_on_resume(models, tmp_path,
+                                                                             monkeypatch):
+    from bevkit.train.ppo import get_ppo_config
+    from bevkit.train.ppo import train as train_ppo
+    ppo = get_ppo_config("tiny", n_envs=1, n_steps=32, batch_size=32, total_steps=32,
+                         towns=["Town01"], env_overrides=list(TINY["overrides"]))
+    monkeypatch.setenv(P.ENV_VAR, f"redlight={models['redlight']}")
+    out = tmp_path / "run"
+    train_ppo(ppo, obs="pred_tl_binary", seed=0, out=out, progress=False)
+    rec = json.loads((out / "train.json").read_text())["models"]
+    assert set(rec) == {"redlight"} and rec["redlight"]["path"] == models["redlight"]
+    assert rec["redlight"]["threshold"] == 0.5 and rec["redlight"]["hold_s"] == 0.0
+    assert json.loads((out / "agent" / "agent.json").read_text())["models"] == rec
+    # a resume that would drive with another classifier is refused, the state left as it was
+    other = tmp_path / "other"
+    shutil.copytree(models["redlight"], other)
+    best = json.loads((other / "best.json").read_text())
+    best["step"] = 999
+    (other / "best.json").write_text(json.dumps(best))
+    monkeypatch.setenv(P.ENV_VAR, f"redlight={other}")
+    before = (out / "last.pt").read_bytes()
+    ppo.total_steps = 64
+    with pytest.raises(BevkitError, match=r"trained with the perception models redlight=.*"
+                                          r"step 999"):
+        train_ppo(ppo, obs="pred_tl_binary", seed=0, out=out, progress=False)
+    assert (out / "last.pt").read_bytes() == before
+    monkeypatch.setenv(P.ENV_VAR, f"redlight={models['redlight']}")
+    assert train_ppo(ppo, obs="pred_tl_binary", seed=0, out=out,
+                     progress=False)["global_step"] == 64

@@ -229,6 +229,15 @@ def describe(kind: str, folder, rec: dict) -> dict:
     return d
 
 
+def models_in_use(pipeline, cfg=None, models=None) -> dict:
+    """{kind: `describe`} of the checkpoints the `Pipeline` ``pipeline`` would load, each checked
+    as `check_model` does ({} for a pipeline without models). Drive results and PPO runs record
+    it, so a number always names the models behind it."""
+    paths = resolve_models(models)
+    return {k: describe(k, *check_model(k, paths[k], cfg, pipeline.spec))
+            for k in pipeline.model_kinds}
+
+
 # ---------------------------------------------------------------------------------------------
 # camera preprocessing shared with the dataset reader
 

@@ -243,13 +243,13 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     obs = obs or agent.pipeline
     agent.check_obs(obs)
     from bevkit.config import get_config
-    from bevkit.env.perception import check_model, describe, resolve_models
+    from bevkit.env.perception import models_in_use, resolve_models
     from bevkit.env.pipelines import Pipeline
     pipe = Pipeline(obs)
     # the checkpoints of a pred_* pipeline, checked against the agent's env before any episode
     cfg = get_config(agent.env_preset)
     models = resolve_models(models)
-    used = {k: describe(k, *check_model(k, models[k], cfg, pipe.spec)) for k in pipe.model_kinds}
+    used = models_in_use(pipe, cfg, models)
     models = {k: models[k] for k in pipe.model_kinds} or None
     episodes = suite_episodes(suite)
     if limit:

@@ -413,6 +413,11 @@ def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
             if k in now and k not in BUDGET_FIELDS and saved[k] != now[k]]
 
 
+def _models_text(models: dict) -> str:
+    return ", ".join(f"{k}={d.get('path')} (step {d.get('step')}, git {d.get('git_revision')})"
+                     for k, d in models.items()) or "none"
+
+
 def _jsonable(cfg: PPOConfig) -> dict:
     d = dataclasses.asdict(cfg)
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
@@ -456,6 +461,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     from tqdm import tqdm
     from bevkit.agents import git_revision, save_agent
     from bevkit.config import get_config
+    from bevkit.env.perception import ENV_VAR, models_in_use
+    from bevkit.env.pipelines import Pipeline
 
     env_preset = env_preset or ppo.preset
     out = Path(out)
@@ -471,7 +478,10 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     torch.manual_seed(seed)
     np.random.seed(seed)
     name = name or out.name
-    env_cfg = get_config(env_preset, list(ppo.env_overrides)).to_dict()
+    cfg = get_config(env_preset, list(ppo.env_overrides))
+    env_cfg = cfg.to_dict()
+    # the perception checkpoints a pred_* pipeline drives with are part of what the agent learnt
+    models = {} if env_fn is not None else models_in_use(Pipeline(obs), cfg)
 
     envs = make_vector_env(ppo, obs, env_preset, seed, env_fn)
     bev_space = envs.single_observation_space["bev"]
@@ -499,6 +509,11 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                               f"{started.get('source') or 'scratch'}, not --init {init}; resume "
                               f"it {'with that' if started else 'without --init'} or choose "
                               f"another --out")
+        if "models" in meta and meta["models"] != models:
+            raise BevkitError(
+                f"{out} was trained with the perception models {_models_text(meta['models'])}, "
+                f"but this run would load {_models_text(models)}; point {ENV_VAR} at the run's "
+                f"models to resume it, or choose another --out")
         changed = _changed_hyperparameters(meta.get("ppo"), ppo)
         if changed:
             raise BevkitError(
@@ -522,6 +537,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             "git_revision": git_revision(), "algorithm": "PPO (bevkit.train.ppo)"}
     if state.get("init"):
         meta["init"] = state["init"]
+    if models:
+        meta["models"] = models
     (out / "train.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
 
     T, N = ppo.n_steps, ppo.n_envs
@@ -585,8 +602,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         state["elapsed_s"] = elapsed0 + time.perf_counter() - t_start
         tmp = out / "last.pt.tmp"
         torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(),
-                    "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed",
-                                                                  "ppo", "init") if k in meta},
+                    "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed", "ppo",
+                                                                  "init", "models") if k in meta},
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(ckpt)
         save_agent(out / "agent", policy, {**meta, "training": {
