@@ -178,6 +178,9 @@ def test_a_hold_bridges_gaps_up_to_its_frames_and_ends_that_many_after_the_last_
     assert rl.hold_steps(0.24, 0.1) == 2
     with pytest.raises(BevkitError, match="hold must be >= 0"):
         rl.hold_steps(-0.1, 0.1)
+    from bevkit.train.redlight import RedLightTask
+    with pytest.raises(BevkitError, match="--hold-s must be >= 0 s"):   # before any training
+        RedLightTask("tiny", {"hold_s": -0.1})
 
 
 @pytest.fixture(scope="module")

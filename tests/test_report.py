@@ -8,7 +8,7 @@ import pytest
 
 from bevkit import BevkitError
 from bevkit.cli import main
-from bevkit.report.study import findings, mean_std, same_agents_ds, write_report
+from bevkit.report.study import findings, goal_lines, mean_std, same_agents_ds, write_report
 
 
 def _iou(classes: dict, frames=100):
@@ -210,6 +210,14 @@ def test_a_frozen_swap_is_compared_with_the_agents_it_drives():
     drive["pred_tl_binary_frozen"][0]["models"] = {"redlight": {"hold_s": 0.5, "threshold": 0.5}}
     assert any("classifier's channel (the classifier's red held 0.5 s), no fine-tuning: DS "
                "0.540" in line for line in findings(None, None, drive))
+    # a swapped agent without a baseline run weighs on neither side, in findings and goals
+    drive["pred_tl_binary_frozen"].append(_drive("gt-tl-binary-cpu-s2", 0.10, 0.2, 0.5))
+    assert same_agents_ds(drive, "pred_tl_binary_frozen", "gt_tl_binary") == \
+        pytest.approx((0.54, 0.68))
+    assert any("with the predicted channel (no fine-tuning; not in the thesis), 2 agent(s): "
+               "**missed by 0.380** (DS 0.320; on the 1 agent(s) with a baseline run 0.540 "
+               "against 0.680 with the ground-truth binary light channel" in line
+               for line in goal_lines(drive))
 
 
 def test_the_fine_tuned_light_row_is_compared_with_the_agents_it_started_from():

@@ -152,7 +152,7 @@ def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> fl
     """Mean DS of the privileged agents (or ``base``'s) with the seeds that experiment ``exp``
     has: the paired baseline (seeds differ by about 0.1 DS, more than some effects measured
     against them)."""
-    rows = baseline_rows(drive, exp, base, frozen=False)
+    rows = compared_rows(drive, exp, base, frozen=False)[1]
     return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
 
 
@@ -283,14 +283,18 @@ INFRACTION_NAMES = {"collision_pedestrian": "pedestrian collisions",
                     "route_deviation": "route deviations", "blocked": "blocked ends"}
 
 
-def baseline_rows(drive: dict, exp: str, base: str, frozen: bool) -> list[dict]:
-    """``base``'s results paired with ``exp``'s: the very agents for a frozen swap, else the
-    agents of the same seeds."""
+def compared_rows(drive: dict, exp: str, base: str, frozen: bool) -> tuple[list, list]:
+    """(``exp``'s rows, ``base``'s rows) that a comparison of the two uses. A frozen swap is
+    compared on the agents both drove (an agent without a baseline would weigh on one side
+    only); a trained variant keeps all its rows, against ``base``'s agents of the same seeds."""
+    rows = drive.get(exp, [])
     if frozen:
-        names = {r.get("agent") for r in drive.get(exp, [])}
-        return [r for r in drive.get(base, []) if r.get("agent") in names]
-    seeds = {agent_seed(r) for r in drive.get(exp, [])} - {None}
-    return [r for r in drive.get(base, []) if agent_seed(r) in seeds]
+        names = {r.get("agent") for r in drive.get(base, [])}
+        rows = [r for r in rows if r.get("agent") in names]
+        mine = {r.get("agent") for r in rows}
+        return rows, [r for r in drive.get(base, []) if r.get("agent") in mine]
+    seeds = {agent_seed(r) for r in rows} - {None}
+    return rows, [r for r in drive.get(base, []) if agent_seed(r) in seeds]
 
 
 def pooled_rates(rows: list[dict]) -> dict | None:
@@ -306,8 +310,8 @@ def pooled_rates(rows: list[dict]) -> dict | None:
 def what_limits(drive: dict, exp: str, base: str, frozen: bool) -> str:
     """The measured differences from the baseline that cost DS: the infraction rates that rose
     (more than 0.05 per km, the two largest) and a lower RC (by more than 0.05)."""
-    a = pooled_rates(drive.get(exp, []))
-    b = pooled_rates(baseline_rows(drive, exp, base, frozen))
+    a_rows, b_rows = compared_rows(drive, exp, base, frozen)
+    a, b = pooled_rates(a_rows), pooled_rates(b_rows)
     if a is None or b is None:
         return ""
     rise = sorted(((a["per_km"][k] - b["per_km"][k], k) for k in INFRACTION_NAMES), reverse=True)
@@ -330,19 +334,25 @@ def goal_lines(drive: dict) -> list[str]:
                 continue
             judged = True
             ds = mean_std([r["mean"]["DS"] for r in rows])[0]
-            b_rows = baseline_rows(drive, exp, base, frozen)
+            a_rows, b_rows = compared_rows(drive, exp, base, frozen)
             b = mean_std([r["mean"]["DS"] for r in b_rows])[0] if b_rows else None
             if kind == "loss":
                 if b is None:
                     out.append(f"{claim}: {EXPERIMENTS[exp][0]}: DS {ds:.3f}, no baseline run.")
                     continue
+                ds = mean_std([r["mean"]["DS"] for r in a_rows])[0]   # on the same agents
                 gap = (b - ds) - target
                 got = f"DS {ds:.3f} against {b:.3f}, {ds - b:+.3f}"
             else:
                 gap = target - ds
                 same = "agents" if frozen else "seeds"
-                got = f"DS {ds:.3f}" + ("" if b is None else f"; {b:.3f} with the "
-                                        f"{EXPERIMENTS[base][0]}, same {same}")
+                got = f"DS {ds:.3f}"
+                if b is not None and len(a_rows) == len(rows):
+                    got += f"; {b:.3f} with the {EXPERIMENTS[base][0]}, same {same}"
+                elif b is not None:                 # some agents were not driven on the baseline
+                    a_ds = mean_std([r["mean"]["DS"] for r in a_rows])[0]
+                    got += (f"; on the {len(a_rows)} agent(s) with a baseline run {a_ds:.3f} "
+                            f"against {b:.3f} with the {EXPERIMENTS[base][0]}")
             verdict = "met" if gap <= 0 else f"missed by {gap:.3f}"
             why = "" if gap <= 0 else what_limits(drive, exp, base, frozen)
             out.append(f"{claim}: {EXPERIMENTS[exp][0]}, {len(rows)} agent(s): **{verdict}** "
@@ -355,12 +365,10 @@ def goal_lines(drive: dict) -> list[str]:
 def same_agents_ds(drive: dict, exp: str, base: str) -> tuple[float | None, float | None]:
     """Mean DS of ``exp`` and of ``base`` over the agents both drove: a frozen swap's own
     baseline (the mean over all of ``base``'s agents would mix in agents never swapped)."""
-    a = {r.get("agent"): r["mean"]["DS"] for r in drive.get(exp, [])}
-    b = {r.get("agent"): r["mean"]["DS"] for r in drive.get(base, [])}
-    both = sorted(set(a) & set(b))
-    if not both:
+    a, b = compared_rows(drive, exp, base, frozen=True)
+    if not a:
         return None, None
-    return mean_std([a[k] for k in both])[0], mean_std([b[k] for k in both])[0]
+    return (mean_std([r["mean"]["DS"] for r in a])[0], mean_std([r["mean"]["DS"] for r in b])[0])
 
 
 # experiments that drive the same agents as another one, on the same episodes: a swap of inputs

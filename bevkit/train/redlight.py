@@ -242,7 +242,8 @@ class RedLightTask(Task):
         self.calib_episodes = int(options.get("calib_episodes") or 0)
         self.apply_calibration = bool(options.get("apply_calibration"))
         self.hold_s = float(options.get("hold_s") or 0.0)
-        rl.hold_steps(self.hold_s, 0.1)          # refuses a negative hold before training
+        if self.hold_s < 0:                       # refused before training, not at its end
+            raise BevkitError(f"--hold-s must be >= 0 s (got {self.hold_s:g}); 0 is no hold")
         self.held_out: list[int] = []
 
     def canonical_model_config(self, d: dict) -> dict:
