@@ -583,13 +583,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
     except BevkitError as e:      # bad input: one line (a message may quote a multi-line cause)
         print(f"bevkit: error: {' '.join(str(e).splitlines())}", file=sys.stderr)
-        return 2
+        rc = 2
     except KeyboardInterrupt:
         print("bevkit: interrupted", file=sys.stderr)
         return 130
+    if "torch.distributed" in sys.modules:       # a torchrun rank ends here (docs/ddp.md)
+        from bevkit.train.supervised import exit_if_distributed
+        exit_if_distributed(rc)
+    return rc
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -274,7 +275,12 @@ def setup_distributed(device: str | None) -> torch.device:
         torch.distributed.init_process_group("nccl" if dev.type == "cuda" else "gloo",
                                              timeout=datetime.timedelta(minutes=60))
         atexit.register(_teardown)
+        global _OWN_GROUP
+        _OWN_GROUP = True
     return dev
+
+
+_OWN_GROUP = False        # True once this module started the process group (under torchrun)
 
 
 def _teardown():
@@ -283,6 +289,19 @@ def _teardown():
         # active exception") when its peer had already torn the group down
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
+
+
+def exit_if_distributed(rc: int) -> None:
+    """After a command that ran under torchrun in a process group this module started: leave
+    the group with the other ranks, then end the process at once with ``rc``. The interpreter's
+    own teardown is skipped because gloo's threads have, rarely, aborted it ("terminate called
+    without an active exception") after every file was written, failing a finished job."""
+    if not (_OWN_GROUP and is_distributed()):
+        return
+    _teardown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def wrap_ddp(model, device):
