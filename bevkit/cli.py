@@ -182,7 +182,7 @@ def cmd_train_ppo(args) -> int:
     from bevkit.train.ppo import train_command
     _out_folder(args.out)
     summary = train_command(args.preset, args.seed, args.obs, args.out, args.steps, args.minutes,
-                            hyperparameters=args.hp, init=args.init)
+                            hyperparameters=args.hp, init=args.init, steps_like=args.steps_like)
     print(json.dumps(summary))
     return 0
 
@@ -394,9 +394,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--obs", default="privileged", help="observation pipeline (see docs/rl.md)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, curve, agent/)")
-    p.add_argument("--steps", type=_non_negative(int),
-                   help="total environment steps (default: the preset's; 0: the imitation warm "
-                        "start only)")
+    steps = p.add_mutually_exclusive_group()
+    steps.add_argument("--steps", type=_non_negative(int),
+                       help="total environment steps (default: the preset's; 0: the imitation "
+                            "warm start only)")
+    steps.add_argument("--steps-like", metavar="RUN",
+                       help="as many PPO steps as the PPO run folder RUN reached (its last.pt), "
+                            "e.g. to train a slower pipeline as long as a faster one in steps; "
+                            "add --minutes 0 to lift the time budget")
     p.add_argument("--minutes", type=_non_negative(float),
                    help="wall-time budget (default: the preset's; 0: none)")
     p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",

@@ -18,6 +18,13 @@ with the classifier's channel, no fine-tuning; not a thesis row) and
 ``pred_tl_binary_finetuned`` (the ``gt_tl_binary`` agents fine-tuned by PPO with the
 classifier's channel, ``--init``, the same budget again; `FINE_TUNED`).
 
+Budgets: every agent trains ``ppo_minutes`` (the cpu preset's 60; ``pred_route`` twice that),
+except ``pred_tl_binary``, which trains as many PPO steps as the ``gt_tl_binary`` run of its
+seed reached (``--steps-like``, no time limit; `STEP_MATCHED`): with the classifier in the loop
+a step costs about four times as much, and the thesis compares the two light channels at equal
+training. Every closed-loop row drives the policy a run ships: ``agent-best/`` where the PPO
+preset keeps a held-out selection (cpu, paper), else ``agent/``.
+
 Perception models used in the loop are this study's runs (``RUNS/simplebev-2c``, ``RUNS/route``,
 ``RUNS/redlight``), passed as ``BEVKIT_MODELS``; with ``frozen_agents`` (the quickstart) the
 frozen agents' closed-loop rows use the committed cpu-preset checkpoints instead, because a
@@ -41,6 +48,10 @@ AGENT_EXPERIMENTS = ("no_road_lane", "target_heatmap", "pred_route", "gt_tl_bina
 # experiment -> (the pipeline it trains with, the experiment whose agent of the same seed it
 # starts from with --init); the others train with their own name's pipeline from scratch
 FINE_TUNED = {"pred_tl_binary_finetuned": ("pred_tl_binary", "gt_tl_binary")}
+# experiment -> the experiment whose run of the same seed sets its PPO steps under a time budget
+# (`--steps-like`): the classifier in the loop makes each step about 4x as slow, and the thesis
+# compares the two light channels at equal training, not equal minutes
+STEP_MATCHED = {"pred_tl_binary": "gt_tl_binary"}
 
 
 @dataclass
@@ -64,10 +75,12 @@ class StudyConfig:
         self.data = self.data or f"datasets/{self.preset}"
         self.runs = self.runs or f"runs/study-{self.preset}"
         self.out = self.out or f"reports/{self.preset}"
-        for exp, (_, base) in FINE_TUNED.items():
+        for exp, base, what in ([(e, b, "fine-tunes") for e, (_, b) in FINE_TUNED.items()] +
+                                [(e, b, "trains as many steps as") for e, b in
+                                 STEP_MATCHED.items()]):
             if exp in self.experiments and base not in self.experiments[
                     :list(self.experiments).index(exp)]:
-                raise BevkitError(f"study experiment {exp} fine-tunes the {base} agents: list "
+                raise BevkitError(f"study experiment {exp} {what} the {base} agents: list "
                                   f"{base} before it")
 
 
@@ -112,13 +125,21 @@ def plan(c: StudyConfig) -> list[Step]:
             Step(f"eval-{m}", ["eval", m, "--ckpt", f"{runs}/{m}", "--data", data, "--out",
                                f"{out}/{m}", "--json"], stdout=f"{out}/{m}/eval.log.json")]
 
-    def ppo(name, obs, seed, factor=1.0, init=None):
+    from bevkit.train.ppo import get_ppo_config
+
+    def shipped(name):
+        """The policy a run ships: its held-out selection's agent-best/ where the PPO preset
+        selects (cpu, paper), else its last policy."""
+        return f"{runs}/{name}/{'agent-best' if get_ppo_config(P).select_best else 'agent'}"
+
+    def ppo(name, obs, seed, factor=1.0, init=None, steps_like=None):
         argv = ["train", "ppo", "--preset", P, "--seed", str(seed), "--obs", obs, "--out",
                 f"{runs}/{name}"] + (["--init", init] if init else [])
-        if c.ppo_minutes > 0:
+        if c.ppo_minutes > 0 and steps_like:     # as many PPO steps as that run, however long
+            argv += ["--steps-like", steps_like, "--minutes", "0"]
+        elif c.ppo_minutes > 0:
             argv += ["--minutes", str(c.ppo_minutes * factor)]
         elif factor != 1.0:
-            from bevkit.train.ppo import get_ppo_config
             argv += ["--steps", str(int(get_ppo_config(P).total_steps * factor))]
         return Step(f"train-{name}", argv, env={"BEVKIT_MODELS": models})
 
@@ -136,7 +157,7 @@ def plan(c: StudyConfig) -> list[Step]:
         privileged = []
         for s in c.seeds:
             steps.append(ppo(f"roach-{P}-s{s}", "privileged", s))
-            privileged.append((f"{runs}/roach-{P}-s{s}/agent", f"roach-{P}-s{s}"))
+            privileged.append((shipped(f"roach-{P}-s{s}"), f"roach-{P}-s{s}"))
         frozen_models = models
     for agent, name in privileged:
         steps.append(drive("privileged", agent, "privileged", name, frozen_models))
@@ -147,12 +168,14 @@ def plan(c: StudyConfig) -> list[Step]:
         for s in seeds:
             name = f"{exp.replace('_', '-')}-{P}-s{s}"
             obs, base = FINE_TUNED.get(exp, (exp, None))
-            init = f"{runs}/{base.replace('_', '-')}-{P}-s{s}/agent" if base else None
-            steps.append(ppo(name, obs, s, 2.0 if exp == "pred_route" else 1.0, init))
-            steps.append(drive(exp, f"{runs}/{name}/agent", obs, name, models))
+            init = shipped(f"{base.replace('_', '-')}-{P}-s{s}") if base else None
+            like = STEP_MATCHED.get(exp)
+            like = f"{runs}/{like.replace('_', '-')}-{P}-s{s}" if like else None
+            steps.append(ppo(name, obs, s, 2.0 if exp == "pred_route" else 1.0, init, like))
+            steps.append(drive(exp, shipped(name), obs, name, models))
             if exp == "gt_tl_binary":   # the same agent with the classifier's channel, frozen
-                steps.append(drive("pred_tl_binary_frozen", f"{runs}/{name}/agent",
-                                   "pred_tl_binary", name, models))
+                steps.append(drive("pred_tl_binary_frozen", shipped(name), "pred_tl_binary",
+                                   name, models))
     # figures that need the simulator: a camera montage and a closed-loop frame strip of the
     # first frozen privileged agent driving on SimpleBEV's roads and lanes
     steps.append(Step("figure-cameras", ["sim", "cameras", "--town", "Town03", "--weather",

@@ -401,3 +401,27 @@ def test_a_policy_that_ignores_controls_is_blind_to_them_and_reloads_so(tmp_path
     assert agent.policy.ignore_controls
     assert not RoachPolicy.from_spec({k: v for k, v in policy.spec().items()
                                       if k != "ignore_controls"}).ignore_controls
+
+
+def test_steps_like_trains_as_many_steps_as_another_run(tmp_path, capsys):
+    from bevkit.cli import main
+    from bevkit.train.ppo import steps_reached
+    train(get_ppo_config("tiny", total_steps=256), seed=0, out=tmp_path / "base", env_fn=ToyTask,
+          progress=False)
+    assert steps_reached(tmp_path / "base") == 256
+    with pytest.raises(BevkitError, match=r"--steps-like .*none: there is no .*last.pt; train "
+                                          r"that run first"):
+        steps_reached(tmp_path / "none")
+    (tmp_path / "other").mkdir()
+    torch.save({"state": {"global_step": 5}}, tmp_path / "other" / "last.pt")
+    with pytest.raises(BevkitError, match="is not the resume state of a PPO run"):
+        steps_reached(tmp_path / "other")
+    # the CLI refuses a missing run before writing anything, and --steps with --steps-like
+    out = tmp_path / "new"
+    assert main(["train", "ppo", "--preset", "tiny", "--out", str(out), "--steps-like",
+                 str(tmp_path / "none")]) == 2
+    assert "there is no" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit) as e:
+        main(["train", "ppo", "--preset", "tiny", "--out", str(out), "--steps", "64",
+              "--steps-like", str(tmp_path / "base")])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err

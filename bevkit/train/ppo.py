@@ -795,13 +795,31 @@ def parse_hyperparameters(items) -> dict:
     return out
 
 
+def steps_reached(run) -> int:
+    """The PPO steps the run folder ``run`` has reached, from its last.pt (`--steps-like`)."""
+    from bevkit.models.checkpoint import load_checkpoint
+    ckpt = Path(run) / "last.pt"
+    if not ckpt.is_file():
+        raise BevkitError(f"--steps-like {run}: there is no {ckpt}; train that run first, or "
+                          f"give --steps N")
+    saved = load_checkpoint(ckpt, "retrain that run, or give --steps N")
+    if not isinstance(saved, dict) or "obs" not in (saved.get("meta") or {}):
+        raise BevkitError(f"--steps-like {run}: {ckpt} is not the resume state of a PPO run; "
+                          f"give a `bevkit train ppo` folder, or --steps N")
+    return int(saved["state"]["global_step"])
+
+
 def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int | None = None,
                   max_minutes: float | None = None, progress: bool = True,
-                  hyperparameters=None, init: str | None = None) -> dict:
+                  hyperparameters=None, init: str | None = None,
+                  steps_like: str | None = None) -> dict:
     """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides; `init`
-    a frozen agent to fine-tune (bc_steps defaults to 0: no warm start)."""
+    a frozen agent to fine-tune (bc_steps defaults to 0: no warm start); `steps_like` a PPO run
+    folder whose reached steps become ``total_steps``."""
     from bevkit.env.pipelines import Pipeline
     Pipeline(obs).check_available()
+    if steps_like is not None:
+        total_steps = steps_reached(steps_like)
     changes = parse_hyperparameters(hyperparameters)
     if init is not None:
         changes.setdefault("bc_steps", 0)
