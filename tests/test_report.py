@@ -65,7 +65,7 @@ def test_report_tables_exactly(results, capsys):
     assert "Predicted roads and lanes cost little without fine-tuning (thesis -0.049 DS): " \
            "reproduced (bevkit -0.050 against the same seeds' privileged agents)." in text
     assert "The light flag in the measurement vector fails (thesis DS < 0.05): reproduced " \
-           "(bevkit 0.020)." in text
+           "(bevkit 0.020 vs privileged 0.800, same seeds)." in text
     assert "A target heatmap cannot replace the route (thesis DS 0.018): not run." in text
     # Table 4.6: a seed-1 agent is paired with roach-cpu-s1 (0.6); the frozen swap has its row
     assert ("| ground-truth binary light channel | 0.747 +- 0.073 | 0.908 +- 0.034 | "
@@ -240,3 +240,13 @@ def test_the_fine_tuned_light_row_is_compared_with_the_agents_it_started_from():
     assert ("| predicted binary light channel, fine-tuned from the ground-truth-channel agents "
             "(not in the thesis) | - | - | - | 0.600 | 1.000 | 0.600 | 0.700 | "
             "pred-tl-binary-finetuned-cpu-s0 |") in table
+
+
+def test_the_heatmap_finding_says_how_its_episodes_ended():
+    ends = ["route_deviation", "route_deviation", "timeout"]
+    heat = _drive("target-heatmap-cpu-s0", 0.25, 0.3, 0.8)
+    heat["episodes"] = [{"index": i, "DS": 0.25, "end": r} for i, r in enumerate(ends)]
+    drive = {"privileged": [_drive("roach-cpu-s0", 0.8, 1.0, 0.8)], "target_heatmap": [heat]}
+    assert ("A target heatmap cannot replace the route (thesis DS 0.018): not reproduced (bevkit "
+            "0.250 vs privileged 0.800, same seeds; 2 of 3 episodes ended off the route).") in \
+        findings(None, None, drive)

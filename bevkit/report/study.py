@@ -242,8 +242,10 @@ def findings(iou4, iou2, drive) -> list[str]:
         elif d is None:
             out.append(f"{claim}: not run.")
         else:
-            vs = "" if p is None or exp in ("target_heatmap", "tl_flag_measurement") else \
-                f" vs privileged {p:.3f}, same seeds"
+            vs = "" if p is None else f" vs privileged {p:.3f}, same seeds"
+            if exp == "target_heatmap":          # how it fails: the thesis' agent left the route
+                n, total = episodes_ended_by(drive.get(exp, []), "route_deviation")
+                vs += f"; {n} of {total} episodes ended off the route" if total else ""
             out.append(f"{claim}: {'reproduced' if good(d, p) else 'not reproduced'} (bevkit "
                        f"{d:.3f}{vs}).")
     # the frozen swaps (PAIRED), each against the very agents it drives, on their own inputs
@@ -360,6 +362,12 @@ def goal_lines(drive: dict) -> list[str]:
         if not judged:
             out.append(f"{claim}: not run.")
     return out
+
+
+def episodes_ended_by(rows: list[dict], reason: str) -> tuple[int, int]:
+    """(episodes of ``rows`` that ended for ``reason``, episodes with a recorded ending)."""
+    ends = [e.get("end") for r in rows for e in r.get("episodes") or [] if "end" in e]
+    return sum(1 for x in ends if x == reason), len(ends)
 
 
 def same_agents_ds(drive: dict, exp: str, base: str) -> tuple[float | None, float | None]:
