@@ -250,3 +250,17 @@ def test_the_heatmap_finding_says_how_its_episodes_ended():
     assert ("A target heatmap cannot replace the route (thesis DS 0.018): not reproduced (bevkit "
             "0.250 vs privileged 0.800, same seeds; 2 of 3 episodes ended off the route).") in \
         findings(None, None, drive)
+
+
+def test_a_table_names_the_perception_checkpoints_its_rows_drove_with():
+    from bevkit.report.study import drive_table
+    old = {"simplebev": {"path": "checkpoints/sb", "step": 1200, "git_revision": "aaa"}}
+    new = {"simplebev": {"path": "checkpoints/sb", "step": 2700, "git_revision": "bbb"}}
+    rows = [_drive("roach-cpu-s0", 0.7, 1.0, 0.7), _drive("roach-cpu-s1", 0.6, 1.0, 0.6)]
+    rows[0]["models"], rows[1]["models"] = old, new
+    text = drive_table("4.3", {"privileged": [_drive("roach-cpu-s0", 0.8, 1.0, 0.8)],
+                               "pred_road_lane": rows})
+    assert text.endswith("Perception checkpoints in the loop (from the drive results): "
+                         "simplebev `checkpoints/sb` (step 1200, git aaa): roach-cpu-s0; "
+                         "simplebev `checkpoints/sb` (step 2700, git bbb): roach-cpu-s1.\n")
+    assert "Perception checkpoints" not in drive_table("4.4", {"pred_road_lane": rows})

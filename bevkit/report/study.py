@@ -172,7 +172,25 @@ def drive_table(table: str, drive: dict) -> str:
                           if "episodes" in r else r.get("agent", "?") for r in rows) or "-"
         lines.append(f"| {label} | {_thesis(th[0])} | {_thesis(th[1])} | {_thesis(th[2])} | "
                      + " | ".join(cells) + f" | {same} | {names} |")
+    used = models_used(drive, [e for e, (_, _, tables) in EXPERIMENTS.items() if table in tables])
+    if used:
+        lines += ["", "Perception checkpoints in the loop (from the drive results): "
+                  + "; ".join(used) + "."]
     return "\n".join(lines) + "\n"
+
+
+def models_used(drive: dict, exps: list[str]) -> list[str]:
+    """Each perception checkpoint the rows of ``exps`` drove with, once: kind, path, training
+    step and git revision, and the agents that used it -- a table can mix checkpoints when some
+    rows were driven again after a model was retrained."""
+    seen: dict = {}
+    for exp in exps:
+        for r in drive.get(exp, []):
+            for kind, m in sorted((r.get("models") or {}).items()):
+                key = (kind, m.get("path"), m.get("step"), m.get("git_revision"))
+                seen.setdefault(key, []).append(r.get("agent", "?"))
+    return [f"{k} `{p}` (step {st}, git {g}): {', '.join(sorted(set(a)))}"
+            for (k, p, st, g), a in seen.items()]
 
 
 def findings(iou4, iou2, drive) -> list[str]:
