@@ -425,3 +425,16 @@ def test_steps_like_trains_as_many_steps_as_another_run(tmp_path, capsys):
         main(["train", "ppo", "--preset", "tiny", "--out", str(out), "--steps", "64",
               "--steps-like", str(tmp_path / "base")])
     assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+
+
+def test_cli_train_ppo_with_a_missing_perception_checkpoint_exits_2_and_writes_nothing(
+        tmp_path, capsys, monkeypatch):
+    from bevkit.cli import main
+    from bevkit.env.perception import ENV_VAR
+    monkeypatch.setenv(ENV_VAR, f"redlight={tmp_path / 'nope'}")
+    out = tmp_path / "run"
+    assert main(["train", "ppo", "--preset", "tiny", "--obs", "pred_tl_binary", "--out",
+                 str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "red-light classifier checkpoint at" in err and "does not exist" in err
+    assert not out.exists()

@@ -473,15 +473,16 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                           f"--init)")
     # a fresh fine-tuning run: its agent is loaded and checked before anything is written
     init_agent = load_init_agent(init, obs, ppo) if init and not ckpt.exists() else None
+    cfg = get_config(env_preset, list(ppo.env_overrides))
+    env_cfg = cfg.to_dict()
+    # the perception checkpoints a pred_* pipeline drives with are part of what the agent learnt;
+    # a missing or mismatched one is refused here, before anything is written
+    models = {} if env_fn is not None else models_in_use(Pipeline(obs), cfg)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, ppo.torch_threads))
     torch.manual_seed(seed)
     np.random.seed(seed)
     name = name or out.name
-    cfg = get_config(env_preset, list(ppo.env_overrides))
-    env_cfg = cfg.to_dict()
-    # the perception checkpoints a pred_* pipeline drives with are part of what the agent learnt
-    models = {} if env_fn is not None else models_in_use(Pipeline(obs), cfg)
 
     envs = make_vector_env(ppo, obs, env_preset, seed, env_fn)
     bev_space = envs.single_observation_space["bev"]
@@ -816,8 +817,6 @@ def train_command(preset: str, seed: int, obs: str, out: str, total_steps: int |
     """What `bevkit train ppo` runs; `hyperparameters` are --hp NAME=VALUE overrides; `init`
     a frozen agent to fine-tune (bc_steps defaults to 0: no warm start); `steps_like` a PPO run
     folder whose reached steps become ``total_steps``."""
-    from bevkit.env.pipelines import Pipeline
-    Pipeline(obs).check_available()
     if steps_like is not None:
         total_steps = steps_reached(steps_like)
     changes = parse_hyperparameters(hyperparameters)
