@@ -127,6 +127,10 @@ def plan(c: StudyConfig) -> list[Step]:
 
     from bevkit.train.ppo import get_ppo_config
 
+    def run_name(exp, seed):
+        """Experiment ``exp``'s run folder name for ``seed``, e.g. gt-tl-binary-cpu-s0."""
+        return f"{exp.replace('_', '-')}-{P}-s{seed}"
+
     def shipped(name):
         """The policy a run ships: its held-out selection's agent-best/ where the PPO preset
         selects (cpu, paper), else its last policy."""
@@ -166,11 +170,11 @@ def plan(c: StudyConfig) -> list[Step]:
     for exp in c.experiments:
         seeds = c.seeds[:1] if exp == "pred_route" else c.seeds
         for s in seeds:
-            name = f"{exp.replace('_', '-')}-{P}-s{s}"
+            name = run_name(exp, s)
             obs, base = FINE_TUNED.get(exp, (exp, None))
-            init = shipped(f"{base.replace('_', '-')}-{P}-s{s}") if base else None
-            like = STEP_MATCHED.get(exp)
-            like = f"{runs}/{like.replace('_', '-')}-{P}-s{s}" if like else None
+            init = shipped(run_name(base, s)) if base else None
+            matched = STEP_MATCHED.get(exp)
+            like = f"{runs}/{run_name(matched, s)}" if matched else None
             steps.append(ppo(name, obs, s, 2.0 if exp == "pred_route" else 1.0, init, like))
             steps.append(drive(exp, shipped(name), obs, name, models))
             if exp == "gt_tl_binary":   # the same agent with the classifier's channel, frozen
