@@ -96,6 +96,11 @@ def mean_std(values):
     return m, math.sqrt(sum((x - m) ** 2 for x in v) / (len(v) - 1))
 
 
+def mean_ds(rows: list[dict]) -> float | None:
+    """Mean suite DS over result rows (agents); None for none."""
+    return mean_std([r["mean"]["DS"] for r in rows])[0]
+
+
 def fmt(m, s=None, digits=3) -> str:
     if m is None:
         return "not run"
@@ -153,7 +158,7 @@ def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> fl
     has: the paired baseline (seeds differ by about 0.1 DS, more than some effects measured
     against them)."""
     rows = compared_rows(drive, exp, base, frozen=False)[1]
-    return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
+    return mean_ds(rows)
 
 
 def drive_table(table: str, drive: dict) -> str:
@@ -196,8 +201,7 @@ def models_used(drive: dict, exps: list[str]) -> list[str]:
 def findings(iou4, iou2, drive) -> list[str]:
     """One line per thesis conclusion: reproduced, not reproduced, or not run."""
     def ds(exp):
-        rows = drive.get(exp, [])
-        return mean_std([r["mean"]["DS"] for r in rows])[0] if rows else None
+        return mean_ds(drive.get(exp, []))
 
     def paired(exp):
         """(experiment DS, privileged DS over the same seeds, or over all when none match)."""
@@ -353,14 +357,14 @@ def goal_lines(drive: dict) -> list[str]:
             if not rows:
                 continue
             judged = True
-            ds = mean_std([r["mean"]["DS"] for r in rows])[0]
+            ds = mean_ds(rows)
             a_rows, b_rows = compared_rows(drive, exp, base, frozen)
-            b = mean_std([r["mean"]["DS"] for r in b_rows])[0] if b_rows else None
+            b = mean_ds(b_rows)
             if kind == "loss":
                 if b is None:
                     out.append(f"{claim}: {EXPERIMENTS[exp][0]}: DS {ds:.3f}, no baseline run.")
                     continue
-                ds = mean_std([r["mean"]["DS"] for r in a_rows])[0]   # on the same agents
+                ds = mean_ds(a_rows)   # on the same agents
                 gap = (b - ds) - target
                 got = f"DS {ds:.3f} against {b:.3f}, {ds - b:+.3f}"
             else:
@@ -370,7 +374,7 @@ def goal_lines(drive: dict) -> list[str]:
                 if b is not None and len(a_rows) == len(rows):
                     got += f"; {b:.3f} with the {EXPERIMENTS[base][0]}, same {same}"
                 elif b is not None:                 # some agents were not driven on the baseline
-                    a_ds = mean_std([r["mean"]["DS"] for r in a_rows])[0]
+                    a_ds = mean_ds(a_rows)
                     got += (f"; on the {len(a_rows)} agent(s) with a baseline run {a_ds:.3f} "
                             f"against {b:.3f} with the {EXPERIMENTS[base][0]}")
             verdict = "met" if gap <= 0 else f"missed by {gap:.3f}"
@@ -394,7 +398,7 @@ def same_agents_ds(drive: dict, exp: str, base: str) -> tuple[float | None, floa
     a, b = compared_rows(drive, exp, base, frozen=True)
     if not a:
         return None, None
-    return (mean_std([r["mean"]["DS"] for r in a])[0], mean_std([r["mean"]["DS"] for r in b])[0])
+    return mean_ds(a), mean_ds(b)
 
 
 # experiments that drive the same agents as another one, on the same episodes: a swap of inputs
