@@ -45,6 +45,9 @@ def fixtures(tmp_path_factory) -> dict[str, Path]:
     ds = base / "ds"
     assert main(["collect", "--out", str(ds), *DS_ARGS.split(), "--quiet"]) == 0
     f = {"base": base, "ds": ds, "ckpt": CKPT, "agents": AGENTS}
+    f["allval"] = base / "allval"                     # an evaluation-only collection
+    assert main(["collect", "--out", str(f["allval"]),
+                 *DS_ARGS.replace("0.5", "1").split(), "--quiet"]) == 0
 
     f["empty"] = base / "empty"
     f["empty"].mkdir()
@@ -162,6 +165,8 @@ def _cases():
         ("collect --out {out} --episodes 1 --workers 0 --preset tiny", "--workers must be >= 1"),
         ("collect --out {out} --episodes 1 --towns Town99 --preset tiny", "unknown town"),
         ("collect --out {out} --preset tiny", "give --episodes N or --hours H"),
+        ("collect --out {out} --episodes 1 --val-share 1.5 --preset tiny",
+         "val share must be in [0, 1]"),
         ("collect --out {out} --episodes 1 --set sim.nope=1 --preset tiny",
          "unknown field 'nope'"),
         ("collect --out {out} --episodes 1 --backend nosuch", "invalid choice: 'nosuch'"),
@@ -194,6 +199,7 @@ def _cases():
         t = f"train {m} --preset tiny --quiet --threads 1"
         c += [
             (f"{t} --data {{out}} --out {{out}}/run", "no such folder"),
+            (f"{t} --data {{allval}} --out {{out}}/run", "the train split is empty"),
             (f"{t} --data {{foreignpq}} --out {{out}}/run", "no meta.json"),
             (f"{t} --data {{newer}} --out {{out}}/run", "schema version 2 is not supported"),
             (f"{t} --data {{badshard}} --out {{out}}/run", "not a bevkit dataset shard"),

@@ -281,6 +281,10 @@ def test_split_by_episode_deterministic():
     assert all(sum(x == "val" for x in s[b: b + 10]) == 1 for b in range(0, 1000, 10))
     assert s != [split_of(6, i, 0.1) for i in range(1000)]
     assert all(x == "train" for x in (split_of(5, i, 0.0) for i in range(50)))
+    assert all(x == "val" for x in (split_of(5, i, 1.0) for i in range(50)))   # a test collection
+    for bad in (-0.1, 1.5):
+        with pytest.raises(BevkitError, match=r"val share must be in \[0, 1\]"):
+            tiny_config(val_share=bad)
     c = tiny_config(episodes=40)
     specs = [episode_spec(c, i) for i in range(40)]
     assert [episode_spec(c, i) for i in range(40)] == specs

@@ -382,6 +382,9 @@ def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, cap
     n = sum(v["frames"] for st in out["styles"].values() for v in st.values())
     errors = sum(v["errors"] for st in out["styles"].values() for v in st.values())
     assert n == 30 and errors == ep["errors"]
+    (style, m), = out["metrics"].items()                              # Town01: near-side only
+    assert style == "near" and m["n"] == 30
+    assert m["confusion"][0][1] + m["confusion"][1][0] == ep["errors"]
 
 
 def test_trace_stretches_give_the_channels_onset_lag_and_the_run_after():

@@ -10,7 +10,9 @@ Each val frame gets a context from its episode's label sequence (read with plain
 - negatives: ``before`` (within 10 frames before a stretch starts: approaching the zone),
   ``after`` (within 10 frames after one ends: the light turned green or the ego left the zone),
   ``stopped`` (elsewhere, speed < 0.5 m/s), ``moving`` (the rest).
-Errors at the threshold the closed loop uses (the checkpoint's decision threshold, or
+It also prints each light style's metrics (precision, recall, F1, AUROC, confusion, as
+`bevkit eval redlight`), so one scoring pass of a large split gives both. Errors at the
+threshold the closed loop uses (the checkpoint's decision threshold, or
 ``--threshold``) are counted per context, and per episode (town, weather, red-light frames,
 errors, F1, the mean score of its red-light frames: one stop the model cannot see, in fog or
 at night, shows there as a low mean). ``--episodes`` or ``--calibration`` (the train episodes
@@ -122,7 +124,11 @@ def main(argv=None) -> dict:
             "red_frames": int(pos.sum()), "errors": int(((s[m] >= thr) != pos).sum()),
             "f1": round(rl.metrics(y[m], s[m], thr)["f1"], 3) if pos.any() else None,
             "mean_score_red": round(float(s[m][pos].mean()), 3) if pos.any() else None})
+    styles = np.array([style_of[ds.ep_town[ds.locate(int(i))[0]]] for i in idx])
+    summary = {style: rl.metrics(y[styles == style], s[styles == style], thr)
+               for style in ("near", "far") if (styles == style).any()}
     out = {"ckpt": str(a.ckpt), "threshold": thr, "split": a.split, "frames": int(len(idx)),
+           "metrics": summary,
            "styles": {style: {k: {"frames": n, "errors": err, "error_rate": round(err / n, 3)}
                               for k, (n, err) in sorted(r.items())}
                       for style, r in rows.items()},
@@ -131,6 +137,11 @@ def main(argv=None) -> dict:
         print(json.dumps(out, indent=1))
     else:
         print(f"threshold {thr:.3f}, {len(idx)} {a.split} frames")
+        for style, m in summary.items():
+            print(f"{style}-side: {m['n']} frames, {m['n_pos']} red; precision "
+                  f"{m['precision']:.3f} recall {m['recall']:.3f} F1 {m['f1']:.3f} AUROC "
+                  f"{'-' if m['auroc'] is None else format(m['auroc'], '.3f')}; confusion "
+                  f"{m['confusion']}")
         for style, by_context in out["styles"].items():
             print(f"\n{style}-side lights\n| context | frames | errors | error rate |\n"
                   "|---|---|---|---|")

@@ -11,7 +11,8 @@ differs.
 Split: episodes are taken in blocks of 10 consecutive indices; in each block round(10 x
 val_share) positions (a permutation seeded by (S, block)) are validation. Deterministic,
 independent of the dataset's size (growing a dataset never moves an episode), exactly 10 % for
-whole blocks.
+whole blocks. ``val_share=1`` makes every episode validation: a held-out test collection that
+the evaluators read and the trainers refuse (their train split is empty).
 
 An episode runs `episode_s` seconds of simulated time in endless-route mode with training traffic
 density, and ends early at a collision, a route deviation or being blocked (`end_on`); the frame
@@ -92,8 +93,9 @@ class CollectConfig:
             raise BevkitError("collect: JPEG quality must be 90-95 (SPEC 10)")
         if not 32 <= self.row_group_frames <= 128:
             raise BevkitError("collect: row groups must hold 32-128 frames (SPEC 10)")
-        if not 0.0 <= self.val_share < 1.0:
-            raise BevkitError("collect: val share must be in [0, 1)")
+        if not 0.0 <= self.val_share <= 1.0:
+            raise BevkitError(f"collect: val share must be in [0, 1] (1: an evaluation-only "
+                              f"collection), not {self.val_share}")
         if not self.shard_mb > 0:
             raise BevkitError(f"collect: --shard-mb must be positive, got {self.shard_mb}")
         for s in (self.noise.lateral_share, self.noise.longitudinal_share):

@@ -382,7 +382,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
                           episodes=task.train_episodes(data), **kw)
     val_ds = BevDataset(data, "val", preset=cfg.preset, **kw)
     if len(train_ds) == 0:
-        raise BevkitError(f"{data}: the train split is empty; collect more episodes")
+        raise BevkitError(f"{data}: the train split is empty; collect more episodes (with "
+                          f"--val-share below 1: this may be an evaluation-only collection)")
     if len(val_ds) == 0:
         raise BevkitError(f"{data}: the val split is empty; collect with --val-share > 0")
     if len(train_ds) < cfg.batch_size * world:
