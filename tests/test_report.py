@@ -87,6 +87,22 @@ def test_report_tables_exactly(results, capsys):
     assert text.count("autopilot") == 1
 
 
+def test_the_red_light_section_adds_a_test_collection_when_there_is_one(results):
+    red = results / "redlight"
+    (red / "test").mkdir(parents=True)
+    for folder, data, table in ((red, "datasets/a", "| val table |"),
+                                (red / "test", "datasets/a-test", "| test table |")):
+        (folder / "redlight_val.json").write_text(json.dumps({"ckpt": "runs/rl", "data": data}))
+        (folder / "redlight_val.md").write_text(table + "\n")
+    text = write_report(results)
+    section = text[text.index("### Red-light classifier"):text.index("## Closed loop")]
+    assert section.index("| val table |") < section.index("| test table |")
+    assert "On a held-out test collection, `datasets/a-test` (an evaluation-only dataset, " \
+           "`bevkit collect --val-share 1`), the classifier `runs/rl`:\n\n| test table |" in section
+    (red / "test" / "redlight_val.json").unlink()
+    assert "test table" not in write_report(results)
+
+
 def test_report_refuses_missing_folder_and_bad_json(tmp_path, results, capsys):
     assert main(["report", "--out", str(tmp_path / "nothing")]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -10,6 +10,8 @@ Layout of the results folder::
     simplebev-2c/iou_val.json      bevkit eval iou (2 classes)          -> Table 4.2
     route/route_val.json           bevkit eval route                    -> route IoU
     redlight/redlight_val.json     bevkit eval redlight                 -> red-light metrics
+    redlight/test/redlight_val.json  the same checkpoint on a held-out test collection
+                                   (bevkit collect --val-share 1; optional)
     drive/EXPERIMENT/*.json        bevkit eval drive --json, one file per agent (seed)
     dataset.json                   bevkit dataset info --json (optional)
     bench_models.json              python tools/bench_models.py --json (optional)
@@ -465,6 +467,12 @@ def reference_table(drive: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _evaluation_table(md: Path, root: Path) -> str:
+    """An evaluation's own markdown table, or a pointer to its JSON where the table is absent."""
+    return (md.read_text().strip() if md.is_file()
+            else f"see {md.with_suffix('.json').relative_to(root)}")
+
+
 def write_report(root: Path, preset: str = "cpu") -> str:
     """Assemble ``root/README.md`` from the result files under ``root``; returns the text."""
     root = Path(root)
@@ -500,9 +508,14 @@ def write_report(root: Path, preset: str = "cpu") -> str:
         if res is None:
             parts.append("not run")
         else:    # the evaluation's own table (bevkit eval route / redlight)
-            parts.append(md.read_text().strip() if md.is_file() else
-                         f"see {md.with_suffix('.json').relative_to(root)}")
+            parts.append(_evaluation_table(md, root))
         parts.append("")
+    red_test = _read(root / "redlight" / "test" / "redlight_val.json")
+    if red_test:
+        parts += [f"On a held-out test collection, `{red_test.get('data')}` (an "
+                  "evaluation-only dataset, `bevkit collect --val-share 1`), the classifier "
+                  f"`{red_test.get('ckpt')}`:", "",
+                  _evaluation_table(root / "redlight" / "test" / "redlight_val.md", root), ""]
     parts += ["", "## Closed loop", "",
               "Suite scores are means over the suite's episodes per agent, then mean +- sample "
               "std over agents (seeds).", ""]
