@@ -524,3 +524,40 @@ def test_a_cpu_run_from_before_crops_resumes_without_one(tmp_path):
     assert task.cfg.crops == () and task.cfg.camera_size == (160, 80)
     fresh, _ = T.task_and_config("cpu", out=tmp_path / "new")
     assert fresh.cfg.crops == (rl.FAR_LIGHT_CROP,)
+
+
+def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
+    """A red stretch with the ego at a stop zone's centre belongs to that zone's light; the
+    training count is per (town, light)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from bevkit.sim.layouts import get_town
+    tool = _tool("redlight_stops")
+    assert tool.stretches([0, 1, 1, 0, 1, 0, 0, 1]) == [(1, 2), (4, 4), (7, 7)]
+    town = get_town("Town03")
+    centres = town.stop_zones.mean(axis=1)
+    zone = next(z for z in range(len(centres))            # a zone no other light's zone overlaps
+                if tool.lights_at(town, centres[z]) == [int(town.stop_zone_light[z])])
+    light = int(town.stop_zone_light[zone])
+    weather = json.dumps({"name": "noon"})
+
+    def dataset(root, episodes):
+        (root / "data").mkdir(parents=True)
+        pq.write_table(pa.table({"episode_id": [e for e, _, _ in episodes],
+                                 "town": ["Town03"] * len(episodes),
+                                 "split": [s for _, s, _ in episodes],
+                                 "weather_start": [weather] * len(episodes)}),
+                       root / "episodes.parquet")
+        rows = [(e, f, *(centres[zone] if red else (0.0, 0.0)), red)
+                for e, _, labels in episodes for f, red in enumerate(labels)]
+        pq.write_table(pa.table(dict(zip(("episode_id", "frame", "ego_x", "ego_y", "red_light"),
+                                         map(list, zip(*rows))))), root / "data" / "f.parquet")
+        return root
+
+    test = dataset(tmp_path / "test", [(0, "val", [False, True, True, True, False])])
+    train = dataset(tmp_path / "train", [(0, "train", [True, True, False, True]),
+                                         (1, "val", [True])])           # val: not counted
+    out = tool.main(["--data", str(test), "--train-data", str(train), "--json"])
+    (stop,) = out["stops"]
+    assert stop["lights"] == [light] and (stop["first_frame"], stop["frames"]) == (1, 3)
+    assert stop["train_stops_at_light"] == 2 and out["train_stops"] == 2
