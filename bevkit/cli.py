@@ -525,7 +525,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     _add_backend_args(p)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--val-share", type=float, default=0.1, help="validation share, by episode (1: an evaluation-only test collection)")
+    p.add_argument("--val-share", type=float, default=0.1,
+                   help="validation share, by episode (1: an evaluation-only test collection)")
     p.add_argument("--noise-lateral", type=float, default=0.2, help="share of episodes with "
                    "lateral perturbations")
     p.add_argument("--noise-longitudinal", type=float, default=0.2, help="share of episodes "
