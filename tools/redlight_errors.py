@@ -103,12 +103,13 @@ def main(argv=None) -> dict:
     style_of = {t: light_style(t) for t in set(ds.ep_town)}
     rows = {"near": {}, "far": {}}         # style -> "red CONTEXT" -> [frames, errors]
     ep_of = np.empty(len(idx), int)
+    styles = np.empty(len(idx), object)
     for i in idx:
         e, f = ds.locate(int(i))
-        ep_of[i] = int(ds.ep_id[e])
+        ep_of[i], styles[i] = int(ds.ep_id[e]), style_of[ds.ep_town[e]]
         label = bool(y[i])
         key = ("red " if label else "not red ") + ctx_of[ep_of[i]][f]
-        r = rows[style_of[ds.ep_town[e]]].setdefault(key, [0, 0])
+        r = rows[styles[i]].setdefault(key, [0, 0])
         r[0] += 1
         r[1] += int(bool(s[i] >= thr) != label)
     eps = read_episodes(Path(a.data)).select(["episode_id", "town", "weather_start"]).to_pylist()
@@ -124,7 +125,6 @@ def main(argv=None) -> dict:
             "red_frames": int(pos.sum()), "errors": int(((s[m] >= thr) != pos).sum()),
             "f1": round(rl.metrics(y[m], s[m], thr)["f1"], 3) if pos.any() else None,
             "mean_score_red": round(float(s[m][pos].mean()), 3) if pos.any() else None})
-    styles = np.array([style_of[ds.ep_town[ds.locate(int(i))[0]]] for i in idx])
     summary = {style: rl.metrics(y[styles == style], s[styles == style], thr)
                for style in ("near", "far") if (styles == style).any()}
     out = {"ckpt": str(a.ckpt), "threshold": thr, "split": a.split, "frames": int(len(idx)),
