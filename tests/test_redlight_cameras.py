@@ -531,6 +531,9 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
     training count is per (town, light)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
+    from bevkit.data import schema as S
+    from bevkit.render.camera import default_rig
+    from bevkit.render.scene import red_lamp_centres
     from bevkit.sim.layouts import get_town
     tool = _tool("redlight_stops")
     assert tool.stretches([0, 1, 1, 0, 1, 0, 0, 1]) == [(1, 2), (4, 4), (7, 7)]
@@ -539,6 +542,7 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
     zone = next(z for z in range(len(centres))            # a zone no other light's zone overlaps
                 if tool.lights_at(town, centres[z]) == [int(town.stop_zone_light[z])])
     light = int(town.stop_zone_light[zone])
+    heading = float(town.lights[light].heading)
     weather = json.dumps({"name": "noon"})
 
     def dataset(root, episodes):
@@ -548,10 +552,15 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
                                  "split": [s for _, s, _ in episodes],
                                  "weather_start": [weather] * len(episodes)}),
                        root / "episodes.parquet")
-        rows = [(e, f, *(centres[zone] if red else (0.0, 0.0)), red)
+        rows = [(e, f, *(centres[zone] if red else (0.0, 0.0)), heading, red)
                 for e, _, labels in episodes for f, red in enumerate(labels)]
-        pq.write_table(pa.table(dict(zip(("episode_id", "frame", "ego_x", "ego_y", "red_light"),
-                                         map(list, zip(*rows))))), root / "data" / "f.parquet")
+        pq.write_table(pa.table(dict(zip(("episode_id", "frame", "ego_x", "ego_y", "ego_yaw",
+                                          "red_light"), map(list, zip(*rows))))),
+                       root / "data" / "f.parquet")
+        (root / "meta.json").write_text(json.dumps({
+            "format": S.FORMAT_NAME, "schema_version": S.SCHEMA_VERSION,
+            "cameras": {"width": 320, "height": 160,
+                                             "calibration": default_rig().to_dict()}}))
         return root
 
     test = dataset(tmp_path / "test", [(0, "val", [False, True, True, True, False])])
@@ -561,3 +570,17 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
     (stop,) = out["stops"]
     assert stop["lights"] == [light] and (stop["first_frame"], stop["frames"]) == (1, 3)
     assert stop["train_stops_at_light"] == 2 and out["train_stops"] == 2
+    # --lamps: the light's red lamp, seen from the zone's centre facing down the approach, is
+    # where the front camera projects it, and a box around that pixel holds all 3 red frames
+    uv, _ = default_rig()["cam_front"].project_world(red_lamp_centres(town)[light][None],
+                                                     centres[zone], heading)
+    u, v = (float(c) for c in uv[0])
+    box = f"{(u - 5) / 320},{(v - 5) / 160},{10 / 320},{10 / 160}"
+    out = tool.main(["--data", str(test), "--lamps", "--crop", box, "--json"])
+    lamps = out["lamps"]["far"]
+    assert lamps["red_frames"] == 3 and lamps["in_image"] == 1.0 and lamps["in_crop"] == 1.0
+    assert lamps["u_percentiles"]["50"] == round(u, 1) and out["stops"][0]["lamp_u_range"] == \
+        [round(u, 1)] * 2
+    off = f"{(u + 6) / 320},{(v - 5) / 160},{10 / 320},{10 / 160}"          # just to its right
+    assert tool.main(["--data", str(test), "--lamps", "--crop", off, "--json"]
+                     )["lamps"]["far"]["in_crop"] == 0.0

@@ -9,7 +9,7 @@ import pytest
 from bevkit import BevkitError
 from bevkit.render.camera import Camera, CameraRig, default_rig
 from bevkit.render.demo import add_vehicle, busy_snapshot, ego_at_light, empty_snapshot
-from bevkit.render.scene import CameraRenderer, montage
+from bevkit.render.scene import CameraRenderer, montage, red_lamp_centres
 from bevkit.render.weather import PRESETS, Weather, preset, sample_weather
 from bevkit.sim.ego import EGO_LENGTH
 from bevkit.sim.layouts import get_town
@@ -268,3 +268,28 @@ def test_far_side_lamp_lies_in_the_red_light_crop(name):
             assert c0 <= xs.min() and xs.max() < c1 and r0 <= ys.min() and ys.max() < r1, \
                 f"{where}: red px x {xs.min()}-{xs.max()}, y {ys.min()}-{ys.max()} outside " \
                 f"the crop x {c0}-{c1}, y {r0}-{r1}"
+
+
+@pytest.mark.parametrize("name", ["Town01", "Town04"])
+def test_red_lamp_centre_projects_onto_the_rendered_red_lamp(name):
+    """`red_lamp_centres` (what tools/redlight_stops.py projects to check the crop box against
+    real stops) is where the renderer draws the red lamp: its projection lies within 1 px of the
+    centroid of the lit red pixels, for several lights and distances."""
+    town = get_town(name)
+    r = CameraRenderer(town)
+    lamps = red_lamp_centres(town)
+    assert lamps.shape == (len(town.lights), 3)
+    cam = "cam_front"
+    for li in range(0, len(town.lights), 4):
+        for before_m in (8.0, 14.0):
+            xy, yaw, _ = ego_at_light(town, li, before_m)
+            snap = empty_snapshot(xy, yaw, len(town.lights))
+            snap.light_state = np.full(len(town.lights), 1)        # the others yellow
+            snap.light_state[li] = 2
+            red, _ = _lamp_pixels(r.render(snap, preset("noon"))[cam])
+            (uv,), (depth,) = r.rig[cam].project_world(lamps[li][None], xy, yaw)
+            ys, xs = np.nonzero(red)
+            where = f"{name} light {li}, {before_m:.0f} m before the line"
+            assert depth > 0 and xs.size >= 4, f"{where}: {xs.size} red px"
+            assert abs(xs.mean() - uv[0]) < 1.0 and abs(ys.mean() - uv[1]) < 1.0, \
+                f"{where}: red px centroid ({xs.mean():.1f}, {ys.mean():.1f}), lamp {uv}"

@@ -48,6 +48,27 @@ GAIN_SCALE = 2.0              # ground gain maps store gain / GAIN_SCALE * 255
 HOUSING = {"near": (2.4, 3.85, 0.55, 0.42, 0.4), "far": (3.9, 6.0, 0.85, 0.5, 0.6)}
 RANGE = {"vehicle": 90.0, "pedestrian": 60.0, "building": 140.0, "prop": 70.0, "light": 110.0}
 
+
+def housing_centres(town) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (n, 2) [m] and yaw (n,) of every light's signal housing: ahead of its pole along
+    the yaw its lamps face."""
+    if not town.lights:
+        return np.zeros((0, 2)), np.zeros(0)
+    hdep = HOUSING["near" if town.light_style == "near" else "far"][3]
+    hy = np.array([lt.housing_yaw for lt in town.lights])
+    pole = np.array([lt.pole_xy for lt in town.lights])
+    return pole + (0.2 + hdep / 2) * np.stack([np.cos(hy), np.sin(hy)], -1), hy
+
+
+def red_lamp_centres(town) -> np.ndarray:
+    """Town-frame centre (n, 3) [m] of every light's red lamp (the top one), on the housing's
+    lit face: where a camera sees a red light."""
+    hz0, hz1, _, hdep, lamp = HOUSING["near" if town.light_style == "near" else "far"]
+    hc, hy = housing_centres(town)
+    face = hc + hdep / 2 * np.stack([np.cos(hy), np.sin(hy)], -1)
+    gap = (hz1 - hz0 - 3 * lamp) / 4
+    return np.concatenate([face, np.full((len(hc), 1), hz1 - gap - lamp / 2)], 1)
+
 GLASS = np.array([72.0, 58.0, 48.0])
 DARK = np.array([28.0, 28.0, 30.0])
 SKIN = np.array([[120, 160, 215], [90, 130, 190], [60, 95, 150], [45, 65, 105]], float)
@@ -277,9 +298,7 @@ class CameraRenderer:
         hz0, hz1, hwid, hdep, lamp = HOUSING["near" if style == "near" else "far"]
         nl = len(town.lights)
         if nl:
-            hy = np.array([lt.housing_yaw for lt in town.lights])
-            pole = np.array([lt.pole_xy for lt in town.lights])
-            hc = pole + (0.2 + hdep / 2) * np.stack([np.cos(hy), np.sin(hy)], -1)
+            hc, hy = housing_centres(town)
             hfoot = box_corners(hc, hy, np.full(nl, hdep), np.full(nl, hwid))
         else:
             hfoot = np.zeros((0, 4, 2))
