@@ -289,3 +289,33 @@ def test_ppo_run_records_its_perception_models_and_refuses_others_on_resume(mode
     monkeypatch.setenv(P.ENV_VAR, f"redlight={models['redlight']}")
     assert train_ppo(ppo, obs="pred_tl_binary", seed=0, out=out,
                      progress=False)["global_step"] == 64
+
+
+def test_an_agent_is_driven_with_the_checkpoints_it_was_trained_with(tmp_path, monkeypatch):
+    """`bevkit eval drive` feeds a frozen agent the perception checkpoints its agent.json names
+    when it drives its own pipeline, so moving the committed defaults on does not change what
+    it sees; $BEVKIT_MODELS or --models still win (with a note), and a swap onto another
+    pipeline (a privileged agent on pred_*) takes the defaults."""
+    from types import SimpleNamespace
+
+    from bevkit.eval.drive import models_for_agent
+    monkeypatch.delenv(P.ENV_VAR, raising=False)
+    agent = SimpleNamespace(name="toy", pipeline="pred_tl_binary", meta={
+        "obs": "pred_tl_binary", "models": {"redlight": {"path": "runs/old-redlight"}}})
+    root = P.repo_root()
+    as_trained = models_for_agent(agent, "pred_tl_binary")
+    assert as_trained["redlight"] == str(root / "runs/old-redlight")
+    assert as_trained["simplebev"] == str(root / P.DEFAULT_MODELS["simplebev"])
+    notes = []
+    other = models_for_agent(agent, "pred_tl_binary", {"redlight": str(tmp_path)}, notes.append)
+    assert other["redlight"] == str(tmp_path) and len(notes) == 1
+    assert "runs/old-redlight" in notes[0] and "toy" in notes[0]
+    monkeypatch.setenv(P.ENV_VAR, f"redlight={tmp_path}")
+    assert models_for_agent(agent, "pred_tl_binary")["redlight"] == str(tmp_path)
+    monkeypatch.delenv(P.ENV_VAR)
+    privileged = SimpleNamespace(name="roach", pipeline="privileged", meta={"obs": "privileged"})
+    assert models_for_agent(privileged, "pred_tl_binary")["redlight"] == \
+        str(root / P.DEFAULT_MODELS["redlight"])
+    # an agent from before agent.json recorded its models: the defaults
+    old = SimpleNamespace(name="old", pipeline="pred_tl_binary", meta={"obs": "pred_tl_binary"})
+    assert models_for_agent(old, "pred_tl_binary") == P.resolve_models()

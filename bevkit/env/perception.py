@@ -110,11 +110,14 @@ def _user_path(path) -> str:
     return str(p)
 
 
-def resolve_models(models=None) -> dict:
-    """{kind: absolute path} from the defaults, ``$BEVKIT_MODELS`` and ``models`` (a dict or a
-    ``KIND=PATH,...`` string), later ones winning."""
+def resolve_models(models=None, trained=None) -> dict:
+    """{kind: absolute path} from the defaults, ``trained`` (the checkpoints an agent was trained
+    with, `trained_models`; paths relative to the checkout), ``$BEVKIT_MODELS`` and ``models``
+    (a dict or a ``KIND=PATH,...`` string), later ones winning."""
     root = repo_root()
     out = {k: str(root / v) for k, v in DEFAULT_MODELS.items()}
+    out.update({k: str(root / v) if not Path(v).is_absolute() else str(v)
+                for k, v in (trained or {}).items() if k in KINDS})
     env = os.environ.get(ENV_VAR, "").strip()
     if env:
         out.update({k: _user_path(v) for k, v in parse_models(env).items()})
@@ -126,6 +129,13 @@ def resolve_models(models=None) -> dict:
             raise BevkitError(f"unknown model kind '{bad[0]}'; use {', '.join(KINDS)}")
         out.update({k: _user_path(v) for k, v in models.items() if v})
     return out
+
+
+def trained_models(meta: dict) -> dict:
+    """{kind: path} of the perception checkpoints an agent's ``agent.json`` (or a PPO run's
+    record) says it was trained with: evaluating it as trained means feeding it the same ones."""
+    return {k: d["path"] for k, d in (meta.get("models") or {}).items()
+            if k in KINDS and isinstance(d, dict) and d.get("path")}
 
 
 # ---------------------------------------------------------------------------------------------

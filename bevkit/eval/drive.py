@@ -229,6 +229,23 @@ class EpisodeCache:
         tmp.replace(self._path(index))
 
 
+def models_for_agent(agent, obs: str, models=None, log=None) -> dict:
+    """{kind: path} of the checkpoints to drive ``agent`` with on pipeline ``obs``: those it was
+    trained with (its ``agent.json``) when it drives its own pipeline, unless ``$BEVKIT_MODELS``
+    or ``models`` name others (then ``log`` is told), else the committed defaults. So a frozen
+    agent is evaluated as trained even after the defaults move on."""
+    from bevkit.env.perception import resolve_models, trained_models
+    from bevkit.env.pipelines import Pipeline
+    trained = trained_models(agent.meta) if obs == agent.pipeline else {}
+    out = resolve_models(models, trained=trained)
+    as_trained = resolve_models(trained=trained)
+    for kind in Pipeline(obs).model_kinds:
+        if log and kind in trained and Path(out[kind]) != Path(as_trained[kind]):
+            log(f"note: agent '{agent.name}' was trained with the {kind} checkpoint "
+                f"{trained[kind]}; this evaluation uses {_portable(out[kind])}")
+    return out
+
+
 def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 1,
              video: str | None = None, video_episodes="0", limit: int | None = None,
              progress: bool = True, models=None, backend: str = "process",
@@ -243,12 +260,12 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     obs = obs or agent.pipeline
     agent.check_obs(obs)
     from bevkit.config import get_config
-    from bevkit.env.perception import models_in_use, resolve_models
+    from bevkit.env.perception import models_in_use
     from bevkit.env.pipelines import Pipeline
     pipe = Pipeline(obs)
     # the checkpoints of a pred_* pipeline, checked against the agent's env before any episode
     cfg = get_config(agent.env_preset)
-    models = resolve_models(models)
+    models = models_for_agent(agent, obs, models, log=print if progress else None)
     used = models_in_use(pipe, cfg, models)
     models = {k: models[k] for k in pipe.model_kinds} or None
     episodes = suite_episodes(suite)
