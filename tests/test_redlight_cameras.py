@@ -584,3 +584,26 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
     off = f"{(u + 6) / 320},{(v - 5) / 160},{10 / 320},{10 / 160}"          # just to its right
     assert tool.main(["--data", str(test), "--lamps", "--crop", off, "--json"]
                      )["lamps"]["far"]["in_crop"] == 0.0
+
+
+def test_ablate_tool_scores_grey_inputs_and_moved_boxes_with_the_same_weights():
+    tool = _tool("redlight_ablate")
+    torch.manual_seed(0)
+    model = rl.RedLightClassifier(rl.preset_config(
+        "tiny", crops=(("cam_front", 0.5, 0.2, 0.3, 0.3),))).eval()
+    with torch.no_grad():                 # a fresh head scores ~0.5 everywhere: sharpen it
+        model.net.get_classifier().weight.mul_(200.0)
+    W, H = model.cfg.camera_size
+    x = torch.rand(3, 2, 3, H, W)
+    grey = tool.grey_variants(model, x)
+    assert set(grey) == {"as_recorded", "right_camera_grey", "front_grey_outside_the_box",
+                         "both_grey_outside_the_box", "front_grey_left_of_the_box"}
+    shifted = tool.box_shifts(model, x, [0.0, -0.2, -0.9])        # -0.9 clamps to the edge
+    assert shifted["+0.000"] == grey["as_recorded"]
+    assert shifted["-0.200"] != grey["as_recorded"]                # another box, another view
+    # greying what the model never reads changes nothing: outside the box of a crop-only
+    # model is all of it, so only a front-free model shows it plainly
+    right_only = rl.RedLightClassifier(rl.preset_config("tiny", cameras=("cam_right",),
+                                                        crops=())).eval()
+    g = tool.grey_variants(right_only, x[:, 1:])
+    assert set(g) == {"as_recorded", "right_camera_grey"}
