@@ -69,16 +69,41 @@ def run_digest(town: str, steps: int, training: bool = False, seed: int = 0) -> 
     return h.hexdigest()
 
 
+def simd_profile() -> tuple[str, ...]:
+    """The SIMD targets NumPy dispatches its kernels (trig, exp, ...) to on this CPU. Their last
+    bits differ between targets, and the simulation feeds them back, so a digest holds for one
+    profile: the same code gives other bytes on an AVX2-only CPU than on an AVX-512 one."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    return tuple(t for t in __cpu_dispatch__ if __cpu_features__.get(t))
+
+
+# Computed on AVX-512 machines (NumPy dispatching to X86_V4) with the code before the speed-up.
 EXPECTED = {
     ("Town01", 300, False): "4c5d856d1a3658ffd2e600ab45c01378cf5489d01d68b09f4136d38a8bc7e43b",
     ("Town03", 300, False): "1eb9a8a5fa7c1da6f41d8aff52f06d5a092f520008c68a1fc3c107e573ba6061",
     ("Town03", 200, True): "0f1136a1f64bcf093d700be8b9ffd03752c599ad8dc4dfb4eb053d6e8054f18a",
 }
+# Per other profile, the same cases with the code of commit 63f8ecb (session 12, which passed
+# against EXPECTED on an AVX-512 machine), first run on an AVX2-only CPU in session 13.
+EXPECTED_BY_PROFILE = {
+    ("X86_V3",): {
+        ("Town01", 300, False): "d374afef9e22a22fa8d01aa83bacf669bbedb9090b8298a6d9683dced3287b64",
+        ("Town03", 300, False): "89b281137e07f1801040fd8657f02f690895c5ae656c9ff965071c9de633e3cd",
+        ("Town03", 200, True): "afabf501d1033e6540ca81fae661b598f87958cc33464ceb5c046edc00d22e43",
+    },
+}
 
 
 @pytest.mark.parametrize("town,steps,training", list(EXPECTED))
 def test_env_bit_identical(town, steps, training):
-    assert run_digest(town, steps, training) == EXPECTED[(town, steps, training)]
+    profile = simd_profile()
+    expected = EXPECTED_BY_PROFILE.get(profile, EXPECTED)[(town, steps, training)]
+    assert run_digest(town, steps, training) == expected, (
+        f"NumPy SIMD profile {profile}: the digest differs from the reference "
+        f"{'for this profile' if profile in EXPECTED_BY_PROFILE else 'of AVX-512 machines'}. "
+        "A code change altered the env's bytes; or this CPU is a profile with no reference yet: "
+        "then run the code of a commit that passed (e.g. 63f8ecb) here with `python "
+        "tests/test_env_determinism.py` and record its digests in EXPECTED_BY_PROFILE")
 
 
 def test_uint8_stack_matches_float_path():
@@ -95,6 +120,7 @@ def test_uint8_stack_matches_float_path():
 
 if __name__ == "__main__":  # prints the digests (to refresh EXPECTED after an intended change)
     import time
+    print("NumPy SIMD profile", simd_profile())
     for key in EXPECTED:
         t0 = time.process_time()
         d = run_digest(*key)
