@@ -424,3 +424,18 @@ def test_readme_snippets_run(dataset):
         exec(compile(code, "README.md", "exec"), {})
         ran += 1
     assert ran >= 3
+
+
+def test_a_town_named_twice_gets_twice_the_episodes():
+    """`--towns Town01-Town06,Town03-Town06` (docs/collect.md): episodes cycle through the 10
+    names, so the far-side towns get 8 episodes in 10 and the near-side ones 2."""
+    from collections import Counter
+
+    from bevkit.sim.layouts import parse_towns
+    towns = parse_towns("Town01-Town06,Town03-Town06")
+    assert towns == ["Town01", "Town02", "Town03", "Town04", "Town05", "Town06",
+                     "Town03", "Town04", "Town05", "Town06"]
+    c = CollectConfig(towns=towns, episodes=300)
+    n = Counter(episode_spec(c, i).town for i in range(300))
+    assert n == {"Town01": 30, "Town02": 30, "Town03": 60, "Town04": 60, "Town05": 60,
+                 "Town06": 60}
