@@ -49,26 +49,6 @@ HOUSING = {"near": (2.4, 3.85, 0.55, 0.42, 0.4), "far": (3.9, 6.0, 0.85, 0.5, 0.
 RANGE = {"vehicle": 90.0, "pedestrian": 60.0, "building": 140.0, "prop": 70.0, "light": 110.0}
 
 
-def housing_centres(town) -> tuple[np.ndarray, np.ndarray]:
-    """Centre (n, 2) [m] and yaw (n,) of every light's signal housing: ahead of its pole along
-    the yaw its lamps face."""
-    if not town.lights:
-        return np.zeros((0, 2)), np.zeros(0)
-    hdep = HOUSING["near" if town.light_style == "near" else "far"][3]
-    hy = np.array([lt.housing_yaw for lt in town.lights])
-    pole = np.array([lt.pole_xy for lt in town.lights])
-    return pole + (0.2 + hdep / 2) * np.stack([np.cos(hy), np.sin(hy)], -1), hy
-
-
-def red_lamp_centres(town) -> np.ndarray:
-    """Town-frame centre (n, 3) [m] of every light's red lamp (the top one), on the housing's
-    lit face: where a camera sees a red light."""
-    hz0, hz1, _, hdep, lamp = HOUSING["near" if town.light_style == "near" else "far"]
-    hc, hy = housing_centres(town)
-    face = hc + hdep / 2 * np.stack([np.cos(hy), np.sin(hy)], -1)
-    gap = (hz1 - hz0 - 3 * lamp) / 4
-    return np.concatenate([face, np.full((len(hc), 1), hz1 - gap - lamp / 2)], 1)
-
 GLASS = np.array([72.0, 58.0, 48.0])
 DARK = np.array([28.0, 28.0, 30.0])
 SKIN = np.array([[120, 160, 215], [90, 130, 190], [60, 95, 150], [45, 65, 105]], float)
@@ -167,6 +147,36 @@ def _clip_near(pts: list) -> list:
             t = fp / (fp - fq)
             out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1]), NEAR))
     return out
+
+
+def housing_centres(town) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (n, 2) [m] and yaw (n,) of every light's signal housing: ahead of its pole along
+    the yaw its lamps face."""
+    if not town.lights:
+        return np.zeros((0, 2)), np.zeros(0)
+    hdep = HOUSING["near" if town.light_style == "near" else "far"][3]
+    hy = np.array([lt.housing_yaw for lt in town.lights])
+    pole = np.array([lt.pole_xy for lt in town.lights])
+    return pole + (0.2 + hdep / 2) * np.stack([np.cos(hy), np.sin(hy)], -1), hy
+
+
+def lamp_heights(style: str) -> np.ndarray:
+    """(z0, z1) [m] of the red, yellow and green lamps (rows, top to bottom) of a housing of
+    light style ``style``, evenly spaced on its face."""
+    hz0, hz1, _, _, lamp = HOUSING["near" if style == "near" else "far"]
+    gap, zc = (hz1 - hz0 - 3 * lamp) / 4, (hz0 + hz1) / 2
+    return np.array([[hz1 - gap - lamp, hz1 - gap], [zc - lamp / 2, zc + lamp / 2],
+                     [hz0 + gap, hz0 + gap + lamp]])
+
+
+def red_lamp_centres(town) -> np.ndarray:
+    """Town-frame centre (n, 3) [m] of every light's red lamp (the top one), on the housing's
+    lit face: where a camera sees a red light."""
+    hdep = HOUSING["near" if town.light_style == "near" else "far"][3]
+    hc, hy = housing_centres(town)
+    face = hc + hdep / 2 * np.stack([np.cos(hy), np.sin(hy)], -1)
+    z = lamp_heights(town.light_style)[0].mean()
+    return np.concatenate([face, np.full((len(hc), 1), z)], 1)
 
 
 class CameraRenderer:
@@ -325,11 +335,8 @@ class CameraRenderer:
         st["radius"] = np.linalg.norm(foot - st["centre"][:, None], axis=-1).max(1) if n \
             else np.zeros(0)
         self._housing_z = (hz0, hz1)
-        zc = (hz0 + hz1) / 2
         # three lamps per housing (red on top), on the face the housing's yaw points to
-        gap = (hz1 - hz0 - 3 * lamp) / 4
-        self._lamp_z = np.array([[hz1 - gap - lamp, hz1 - gap], [zc - lamp / 2, zc + lamp / 2],
-                                 [hz0 + gap, hz0 + gap + lamp]])
+        self._lamp_z = lamp_heights(style)
         self._lamp_s = (0.5 - lamp / hwid / 2, 0.5 + lamp / hwid / 2)
         self._lamp_state = np.array([2, 1, 0])
         self._lamp_on = np.array([LAMP_ON[i] for i in (2, 1, 0)], float)
