@@ -265,7 +265,8 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
     pipe = Pipeline(obs)
     # the checkpoints of a pred_* pipeline, checked against the agent's env before any episode
     cfg = get_config(agent.env_preset)
-    models = models_for_agent(agent, obs, models, log=print if progress else None)
+    models = models_for_agent(agent, obs, models,       # notes on stderr: --json owns stdout
+                              log=(lambda m: print(m, file=sys.stderr)) if progress else None)
     used = models_in_use(pipe, cfg, models)
     models = {k: models[k] for k in pipe.model_kinds} or None
     episodes = suite_episodes(suite)
