@@ -559,8 +559,7 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
                        root / "data" / "f.parquet")
         (root / "meta.json").write_text(json.dumps({
             "format": S.FORMAT_NAME, "schema_version": S.SCHEMA_VERSION,
-            "cameras": {"width": 320, "height": 160,
-                                             "calibration": default_rig().to_dict()}}))
+            "cameras": {"width": 320, "height": 160, "calibration": default_rig().to_dict()}}))
         return root
 
     test = dataset(tmp_path / "test", [(0, "val", [False, True, True, True, False])])

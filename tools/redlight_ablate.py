@@ -49,11 +49,9 @@ def grey_variants(model, x: torch.Tensor) -> dict:
         v[:, cams.index("cam_right")] = GREY
         out["right_camera_grey"] = mean_score(model, v)
     if "cam_front" in cams and model.cfg.crops:
+        from bevkit.models.redlight import crop_pixels
         f = cams.index("cam_front")
-        _, x0, y0, w, h = model.cfg.crops[0]
-        H, W = x.shape[-2:]
-        c0, r0 = round(x0 * W), round(y0 * H)       # the pixels the model cuts
-        c1, r1 = c0 + round(w * W), r0 + round(h * H)
+        c0, r0, c1, r1 = crop_pixels(model.cfg.crops[0], x.shape[-1], x.shape[-2])
         v = x.clone()
         v[:, f] = GREY
         v[:, f, :, r0:r1, c0:c1] = x[:, f, :, r0:r1, c0:c1]

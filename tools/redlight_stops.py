@@ -56,12 +56,14 @@ def stops(root, split: str | None = None, far_only: bool = False) -> list[dict]:
     frames = pads.dataset(root / "data", format="parquet").to_table(
         columns=["episode_id", "frame", "ego_x", "ego_y", "ego_yaw", "red_light"])
     cols = {k: frames[k].to_numpy() for k in frames.column_names}
+    order = np.lexsort((cols["frame"], cols["episode_id"]))      # by episode, then frame
+    ids, first = np.unique(cols["episode_id"][order], return_index=True)
+    rows_of = dict(zip(ids.tolist(), np.split(order, first[1:])))
     out = []
     for e in eps:
         if (split and e["split"] != split) or (far_only and light_style(e["town"]) != "far"):
             continue
-        m = np.flatnonzero(cols["episode_id"] == e["episode_id"])
-        m = m[np.argsort(cols["frame"][m])]
+        m = rows_of.get(e["episode_id"], np.zeros(0, int))
         town = get_town(e["town"])
         for a, b in stretches(cols["red_light"][m]):
             mid = m[(a + b) // 2]
@@ -74,15 +76,12 @@ def stops(root, split: str | None = None, far_only: bool = False) -> list[dict]:
     return out
 
 
-def lamp_pixels(root, rows: list[dict], camera: str = "cam_front") -> None:
-    """Add each stop's red-lamp pixels in ``camera`` (at the recorded size): ``lamp_uv``
-    (frames, 2), NaN where the lamp is behind the camera; a stop at several lights uses the
-    first."""
-    from bevkit.data.dataset import read_meta
-    from bevkit.render.camera import CameraRig
+def lamp_pixels(cam, rows: list[dict]) -> None:
+    """Add each stop's red-lamp pixels in the `Camera` ``cam`` (a recorded calibration):
+    ``lamp_uv`` (frames, 2), NaN where the lamp is behind the camera; a stop at several lights
+    uses the first."""
     from bevkit.render.scene import red_lamp_centres
     from bevkit.sim.layouts import get_town
-    cam = CameraRig.from_dict(read_meta(Path(root))["cameras"]["calibration"])[camera]
     for s in rows:
         lamp = red_lamp_centres(get_town(s["town"]))[s["lights"][0]]
         uv = np.full((len(s["pose"]), 2), np.nan)
@@ -94,10 +93,12 @@ def lamp_pixels(root, rows: list[dict], camera: str = "cam_front") -> None:
 
 def lamp_summary(rows: list[dict], crop, width: int, height: int) -> dict:
     """Per light style: red frames, pixel percentiles (1, 5, 50, 95, 99) of the lamp's u and v,
-    the share in the image and in the crop box ``crop`` = (x0, y0, w, h) as fractions."""
+    the share in the image and in the crop box ``crop`` = (x0, y0, w, h) as fractions, taken as
+    the pixels the model cuts (`bevkit.models.redlight.crop_pixels`)."""
     from bevkit.eval.redlight import light_style
-    x0, y0, w, h = (float(v) for v in crop)
-    box = (x0 * width - 0.5, y0 * height - 0.5, (x0 + w) * width - 0.5, (y0 + h) * height - 0.5)
+    from bevkit.models.redlight import crop_pixels
+    c0, r0, c1, r1 = crop_pixels((None, *crop), width, height)
+    box = (c0 - 0.5, r0 - 0.5, c1 - 0.5, r1 - 0.5)          # pixel centres at integers
     out = {}
     for style in ("near", "far"):
         uv = [s["lamp_uv"] for s in rows if light_style(s["town"]) == style]
@@ -149,8 +150,9 @@ def main(argv=None) -> dict:
         crop = [float(v) for v in a.crop.split(",")] if a.crop else FAR_LIGHT_CROP[1:]
         if len(crop) != 4:
             raise SystemExit(f"--crop takes x0,y0,w,h (fractions of the image), got '{a.crop}'")
-        lamp_pixels(a.data, rows)
+        from bevkit.render.camera import CameraRig
         cams = read_meta(Path(a.data))["cameras"]
+        lamp_pixels(CameraRig.from_dict(cams["calibration"])["cam_front"], rows)
         out["lamps"] = lamp_summary(rows, crop, int(cams["width"]), int(cams["height"]))
         out["lamps"]["crop"] = crop
         for s in rows:

@@ -116,8 +116,7 @@ def resolve_models(models=None, trained=None) -> dict:
     (a dict or a ``KIND=PATH,...`` string), later ones winning."""
     root = repo_root()
     out = {k: str(root / v) for k, v in DEFAULT_MODELS.items()}
-    out.update({k: str(root / v) if not Path(v).is_absolute() else str(v)
-                for k, v in (trained or {}).items() if k in KINDS})
+    out.update({k: str(root / v) for k, v in (trained or {}).items() if k in KINDS})
     env = os.environ.get(ENV_VAR, "").strip()
     if env:
         out.update({k: _user_path(v) for k, v in parse_models(env).items()})

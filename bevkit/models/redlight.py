@@ -184,6 +184,14 @@ FAR_LIGHT_CROP = ("cam_front", 0.5, 0.2, 0.3, 0.3)
 FAR_LIGHT_CROP_1TO1 = ("cam_front", 0.375, 0.125, 0.5, 0.5)
 
 
+def crop_pixels(crop, width: int, height: int) -> tuple[int, int, int, int]:
+    """(c0, r0, c1, r1): the columns c0..c1-1 and rows r0..r1-1 that the crop
+    ``(camera, x0, y0, w, h)`` cuts from a ``width`` x ``height`` image."""
+    _, x0, y0, w, h = crop
+    c0, r0 = round(x0 * width), round(y0 * height)
+    return c0, r0, c0 + round(w * width), r0 + round(h * height)
+
+
 def _cpu(**kw) -> RedLightConfig:
     h, w = _camera("cpu")         # 80 x 160
     # front + right, as measured on the whole val split (reports/cpu/redlight/README.md): F1
@@ -264,11 +272,10 @@ class RedLightClassifier(nn.Module):
         images = images.float()
         B, H, W = images.shape[0], images.shape[-2], images.shape[-1]
         views = [self._resize(images.flatten(0, 1)).view(B, n, 3, *self.cfg.image_size)]
-        for cam, x0, y0, w, h in self.cfg.crops:
-            c0, r0 = round(x0 * W), round(y0 * H)
-            crop = images[:, self.cfg.cameras.index(cam), :, r0:r0 + round(h * H),
-                          c0:c0 + round(w * W)]
-            views.append(self._resize(crop)[:, None])
+        for crop in self.cfg.crops:
+            c0, r0, c1, r1 = crop_pixels(crop, W, H)
+            views.append(self._resize(images[:, self.cfg.cameras.index(crop[0]), :, r0:r1,
+                                             c0:c1])[:, None])
         x = torch.cat(views, 1).flatten(0, 1)
         return (x - self.mean) / self.std
 
@@ -453,5 +460,5 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
            "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP",
-           "FAR_LIGHT_CROP_1TO1", "hold_steps",
+           "FAR_LIGHT_CROP_1TO1", "crop_pixels", "hold_steps",
            "HeldDecision", "held"]
