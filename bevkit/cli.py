@@ -215,7 +215,7 @@ def cmd_train_supervised(args) -> int:
                 "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
-                "hold_s": args.hold_s,
+                "hold_s": args.hold_s, "crop_jitter": _crop_jitter(args.crop_jitter),
                 "out": args.out}        # a resume keeps the cameras the run records
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
@@ -260,6 +260,17 @@ def _crops(items):
                               "(e.g. cam_front:0.375,0.125,0.5,0.5), or 'none'")
         out.append([cam.strip(), *vals])
     return out
+
+
+def _crop_jitter(text):
+    """``"16,8"`` -> [16, 8] (absent -> None; the task checks the values)."""
+    if text is None:
+        return None
+    vals = [v.strip() for v in str(text).split(",")]
+    try:
+        return [int(v) for v in vals] if len(vals) == 2 else vals
+    except ValueError:
+        return vals
 
 
 def _holds(text):
@@ -433,6 +444,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="a full-resolution view cut from a camera, in fractions of the "
                                 "image, repeatable; 'none' for none (default: the preset's, cpu "
                                 "the far-side light box of cam_front; a resume keeps the run's)")
+            p.add_argument("--crop-jitter", metavar="DX,DY",
+                           help="move each training frame's crop boxes by up to DX, DY pixels "
+                                "of the recorded image (default: none; a resume keeps the run's)")
             p.add_argument("--calib-episodes", type=_non_negative(int),
                            help="train episodes held out to calibrate the decision threshold "
                                 "(default: the preset's, cpu 6; 0: the training frames)")

@@ -319,3 +319,46 @@ def test_an_agent_is_driven_with_the_checkpoints_it_was_trained_with(tmp_path, m
     # an agent from before agent.json recorded its models: the defaults
     old = SimpleNamespace(name="old", pipeline="pred_tl_binary", meta={"obs": "pred_tl_binary"})
     assert models_for_agent(old, "pred_tl_binary") == P.resolve_models()
+
+
+def _tool(name):
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_path):
+    from bevkit.agents import save_agent
+    from bevkit.models.roach_policy import RoachPolicy
+    torch.manual_seed(0)
+    save_agent(tmp_path / "agent", RoachPolicy(15, 48, 6),
+               {"name": "toy", "obs": "privileged", "preset": "tiny", "env_preset": "tiny",
+                "seed": 0})
+    tool = _tool("collision_trace")
+    gt = tool.trace_episode(str(tmp_path / "agent"), "privileged", "endless-tiny", 0,
+                            max_steps=5)
+    assert [r["step"] for r in gt["steps"]] == [1, 2, 3, 4, 5]
+    assert all(r["route_iou"] == 1.0 for r in gt["steps"])      # the channel is the route
+    pred = tool.trace_episode(str(tmp_path / "agent"), "pred_route", "endless-tiny", 0,
+                              models={"route": models["route"]}, max_steps=5)
+    assert all(0.0 <= r["route_iou"] <= 1.0 for r in pred["steps"])
+    # the summary of a hand-made trace: a collision at step 4 with a 2-step window
+    rows = [{"step": i + 1, "t": 0.1 * (i + 1), "speed": 4.0 - i, "acc": 0.5 - 0.25 * i,
+             "route_iou": 1.0 - 0.1 * i, "ped_d": [None, 9.0, 6.0, 3.0][i], "v_des": 6.0 - i,
+             "ped_near": int(i > 0), "near_on_seen_route": int(i == 3),
+             "near_on_true_route": int(i > 0)} for i in range(4)]
+    tr = {"agent": "a", "obs": "pred_route", "episode": 0, "town": "Town01", "seed": 1,
+          "dt": 0.1, "steps": rows,
+          "collisions": [{"step": 4, "t": 0.4, "ped": 0, "ego_frame_xy": [1.5, 0.2],
+                          "ped_on_road": True, "speed": 1.0, "on_seen_route": 0.333,
+                          "on_true_route": 1.0}]}
+    s = tool.summarise(tr, window_s=0.2)
+    c, = s["pedestrian_collisions"]
+    assert c["speed_at_window_start"] == 3.0 and c["min_ped_d"] == 3.0
+    assert c["mean_route_iou"] == 0.8 and c["near_on_seen_route"] == 0.333
+    assert c["near_on_true_route"] == 1.0 and c["min_v_des"] == 3.0
+    assert s["encounters"] == {"steps": 3, "mean_speed": 2.0, "seen_on_route": 0.333}

@@ -513,6 +513,55 @@ def test_a_crop_run_trains_records_its_box_and_gets_full_resolution_in_the_loop(
                  "--out", str(tmp_path / "ev")]) == 0
 
 
+def test_a_jittered_crop_cuts_the_moved_box_and_stops_at_the_edge():
+    torch.manual_seed(0)
+    model = rl.RedLightClassifier(rl.preset_config("cpu", crops=(rl.FAR_LIGHT_CROP_1TO1,))).eval()
+    x = torch.rand(3, 2, 3, 160, 320)
+    base = model.preprocess(x).view(3, 3, 3, 80, 160)
+    # the 1:1 box is x 120-280, y 20-100; frame 0 stays, frame 1 moves (+7, -5), frame 2 is
+    # asked to move (+100, -100) and stops at the image's edge: x 160-320, y 0-80
+    shift = torch.tensor([[[0, 0]], [[7, -5]], [[100, -100]]])
+    views = model.preprocess(x, shift).view(3, 3, 3, 80, 160)
+    assert torch.equal(views[:, :2], base[:, :2])               # the whole cameras are kept
+    assert torch.equal(views[0, 2], base[0, 2])
+    assert torch.equal(views[1, 2], (x[1, 0, :, 15:95, 127:287] - model.mean[0]) / model.std[0])
+    assert torch.equal(views[2, 2], (x[2, 0, :, 0:80, 160:320] - model.mean[0]) / model.std[0])
+    assert rl.shifted_box((120, 20, 280, 100), -200, 300, 320, 160) == (0, 80, 160, 160)
+    with pytest.raises(BevkitError, match=r"crop_shift must be \(B, n_crops, 2\)"):
+        model.preprocess(x, torch.zeros(3, 2, 2, dtype=torch.long))
+
+
+def test_crop_jitter_draws_moves_within_its_bounds_only_in_training(tmp_path):
+    task, _ = T.task_and_config("cpu", crop_jitter=[16, 8], shuffle_buffer=0, out=tmp_path)
+    batch = {"frame": torch.arange(64), "red_light": torch.zeros(64),
+             "cameras": torch.zeros(64, 2, 3, 160, 320, dtype=torch.uint8)}
+    a = task.augment(batch, np.random.default_rng(0))["crop_shift"]
+    b = task.augment(batch, np.random.default_rng(0))["crop_shift"]
+    assert a.shape == (64, 1, 2) and torch.equal(a, b)          # seeded: reproducible
+    assert a[..., 0].abs().max() == 16 and a[..., 1].abs().max() == 8   # reaches, never passes
+    assert len(torch.unique(a[..., 0])) > 20                    # spread over the range
+    assert "crop_shift" not in T.task_and_config("cpu", out=tmp_path / "n")[0].augment(
+        batch, np.random.default_rng(0))                        # default: none
+    for bad in ([-1, 2], [1.5, 2], ["a", "b"], [3]):
+        with pytest.raises(BevkitError, match="--crop-jitter must be two non-negative"):
+            T.task_and_config("cpu", crop_jitter=bad)
+    with pytest.raises(BevkitError, match="this model cuts none"):
+        T.task_and_config("cpu", crops=[], crop_jitter=[4, 0])
+
+
+def test_a_jittered_run_records_its_jitter_and_resumes_with_it(data, tmp_path):
+    out = tmp_path / "jit"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 3, "--calib-episodes", 0,
+         "--crop", "cam_front:0.375,0.125,0.5,0.5", "--crop-jitter", "12,6")
+    run = json.loads((out / "train.json").read_text())
+    assert run["train"]["options"]["crop_jitter"] == [12, 6]
+    task, _ = T.task_and_config("tiny", out=out)
+    assert task.crop_jitter == (12, 6)
+    assert main(["train", "redlight", "--data", str(data), "--preset", "tiny", "--out",
+                 str(tmp_path / "bad"), "--quiet", "--crop-jitter", "4"]) == 2
+
+
 def test_a_cpu_run_from_before_crops_resumes_without_one(tmp_path):
     """The cpu preset cuts the far-side crop now; a run folder whose train.json predates crops
     (`runs/redlight-cpu-x3`, the committed checkpoint's run) resumes as it was trained."""

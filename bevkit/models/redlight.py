@@ -192,6 +192,15 @@ def crop_pixels(crop, width: int, height: int) -> tuple[int, int, int, int]:
     return c0, r0, c0 + round(w * width), r0 + round(h * height)
 
 
+def shifted_box(box, dx: int, dy: int, width: int, height: int) -> tuple[int, int, int, int]:
+    """The pixel box (c0, r0, c1, r1) moved by (dx, dy), its size kept; a move past the image's
+    edge stops at the edge."""
+    c0, r0, c1, r1 = box
+    dx = min(max(int(dx), -c0), width - c1)
+    dy = min(max(int(dy), -r0), height - r1)
+    return c0 + dx, r0 + dy, c1 + dx, r1 + dy
+
+
 def _cpu(**kw) -> RedLightConfig:
     h, w = _camera("cpu")         # 80 x 160
     # front + right, as measured on the whole val split (reports/cpu/redlight/README.md): F1
@@ -259,9 +268,14 @@ class RedLightClassifier(nn.Module):
         return F.interpolate(x, size=self.cfg.image_size, mode="bilinear", align_corners=False,
                              antialias=x.shape[-1] > self.cfg.image_width)
 
-    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+    def preprocess(self, images: torch.Tensor, crop_shift: torch.Tensor | None = None
+                   ) -> torch.Tensor:
         """(B, N, 3, H, W) (or (B, 3, H, W) for one camera) -> normalised (B * V, 3, h, w):
-        per frame the N cameras whole, then the crops (V views, frame-major)."""
+        per frame the N cameras whole, then the crops (V views, frame-major).
+
+        ``crop_shift`` (B, n_crops, 2) integers moves each frame's crop boxes by (dx, dy)
+        pixels of the given images (training's box jitter, `shifted_box`); None: the boxes
+        where the config puts them."""
         n = self.cfg.n_cameras
         if images.dim() == 4 and n == 1:
             images = images[:, None]
@@ -272,16 +286,28 @@ class RedLightClassifier(nn.Module):
         images = images.float()
         B, H, W = images.shape[0], images.shape[-2], images.shape[-1]
         views = [self._resize(images.flatten(0, 1)).view(B, n, 3, *self.cfg.image_size)]
-        for crop in self.cfg.crops:
-            c0, r0, c1, r1 = crop_pixels(crop, W, H)
-            views.append(self._resize(images[:, self.cfg.cameras.index(crop[0]), :, r0:r1,
-                                             c0:c1])[:, None])
+        if crop_shift is not None and tuple(crop_shift.shape) != (B, len(self.cfg.crops), 2):
+            raise BevkitError(f"crop_shift must be (B, n_crops, 2) = {(B, len(self.cfg.crops), 2)}"
+                              f", got {tuple(crop_shift.shape)}")
+        for k, crop in enumerate(self.cfg.crops):
+            cam = images[:, self.cfg.cameras.index(crop[0])]
+            box = crop_pixels(crop, W, H)
+            if crop_shift is None:
+                c0, r0, c1, r1 = box
+                views.append(self._resize(cam[:, :, r0:r1, c0:c1])[:, None])
+                continue
+            cuts = []
+            for b, (dx, dy) in enumerate(crop_shift[:, k].tolist()):
+                c0, r0, c1, r1 = shifted_box(box, dx, dy, W, H)
+                cuts.append(self._resize(cam[b:b + 1, :, r0:r1, c0:c1]))
+            views.append(torch.cat(cuts)[:, None])
         x = torch.cat(views, 1).flatten(0, 1)
         return (x - self.mean) / self.std
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        feats = self.net.forward_head(self.net.forward_features(self.preprocess(images)),
-                                      pre_logits=True)
+    def forward(self, images: torch.Tensor, crop_shift: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        feats = self.net.forward_head(
+            self.net.forward_features(self.preprocess(images, crop_shift)), pre_logits=True)
         feats = feats.reshape(-1, self.cfg.n_views * feats.shape[-1])   # view-major
         return self.net.get_classifier()(feats).squeeze(-1)
 
@@ -460,5 +486,5 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
 __all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
            "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP",
-           "FAR_LIGHT_CROP_1TO1", "crop_pixels", "hold_steps",
+           "FAR_LIGHT_CROP_1TO1", "crop_pixels", "shifted_box", "hold_steps",
            "HeldDecision", "held"]

@@ -19,6 +19,14 @@ Augmentation is photometric only (brightness, contrast, colour gain per image,
 `bevkit.train.simplebev.photometric`): no mirror, because light positions are side-specific
 (near-side lights stand on the right of the approach, far-side ones across the junction).
 
+Crop jitter (``crop_jitter`` (dx, dy), `bevkit train redlight --crop-jitter DX,DY`, pixels of
+the recorded image; default none): during training each frame's crop boxes move by whole
+pixels drawn uniformly from [-dx, dx] x [-dy, dy] (stopping at the image's edge), so the model
+has to find the lamp inside the box rather than learn where it usually sits (session 13: moving
+the box by 0.03 of its width under unchanged weights swung a stop's score between 0.02 and
+0.39). Validation and the closed loop cut the boxes where the config puts them. Choose the
+box so that every lamp stays inside it under the largest move, or the move flips labels.
+
 Shuffle buffer: the loop's `RowGroupShuffleSampler` serves each batch from one row group (a
 few seconds of one episode), so a batch's labels are nearly all 0 or all 1 and the red-light
 episodes arrive in bursts; on the cpu run that made the loss swing between 0.01 and 1.5 per
@@ -242,6 +250,7 @@ class RedLightTask(Task):
         self.calib_episodes = int(options.get("calib_episodes") or 0)
         self.apply_calibration = bool(options.get("apply_calibration"))
         self.hold_s = float(options.get("hold_s") or 0.0)
+        self.crop_jitter = crop_jitter_of(options.get("crop_jitter"), self.cfg)
         if self.hold_s < 0:                       # refused before training, not at its end
             raise BevkitError(f"--hold-s must be >= 0 s (got {self.hold_s:g}); 0 is no hold")
         self.held_out: list[int] = []
@@ -315,13 +324,19 @@ class RedLightTask(Task):
         from bevkit.train.simplebev import photometric
         batch = self.buffer(batch, rng)
         imgs = photometric(batch["cameras"].float() / 255.0, rng)
-        return {**batch, "cameras": imgs}
+        out = {**batch, "cameras": imgs}
+        if any(self.crop_jitter):                # each frame's boxes moved (module docstring)
+            dx, dy = self.crop_jitter
+            shape = (len(imgs), len(self.cfg.crops))
+            out["crop_shift"] = torch.from_numpy(np.stack(
+                [rng.integers(-dx, dx + 1, shape), rng.integers(-dy, dy + 1, shape)], -1))
+        return out
 
     def forward(self, model, batch):
         x = batch["cameras"]                     # (B, N, 3, H, W), the config's cameras
         if x.dtype == torch.uint8:
             x = x.float() / 255.0
-        return model(x)
+        return model(x, batch.get("crop_shift"))
 
     def loss(self, out, batch):
         return rl.loss(out, batch["red_light"], self.pos_weight)
@@ -382,6 +397,26 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu", cameras=
 
 
 SHUFFLE_BUFFER = {"paper": 16384, "cpu": 4096, "tiny": 16}
+CROP_JITTER = {"paper": (0, 0), "cpu": (0, 0), "tiny": (0, 0)}   # pixels; docstring
+
+
+def crop_jitter_of(value, cfg: rl.RedLightConfig) -> tuple[int, int]:
+    """``crop_jitter`` (dx, dy) pixels, checked: non-negative integers, and only for a model
+    that cuts crops."""
+    if value is None:
+        return (0, 0)
+    try:
+        dx, dy = (int(v) for v in value)
+        ok = dx >= 0 and dy >= 0 and [dx, dy] == [float(v) for v in value]
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise BevkitError(f"--crop-jitter must be two non-negative whole pixel counts DX,DY "
+                          f"(e.g. 16,8), got {value!r}")
+    if (dx or dy) and not cfg.crops:
+        raise BevkitError("--crop-jitter moves the crop boxes, and this model cuts none; add "
+                          "a --crop or drop --crop-jitter")
+    return (dx, dy)
 
 
 def recorded_choices(out) -> dict:
@@ -404,15 +439,17 @@ def recorded_choices(out) -> dict:
             "crops": mc.get("crops") or [],
             "calib_episodes": int(opts.get("calib_episodes") or 0),
             "apply_calibration": bool(opts.get("apply_calibration")),
-            "hold_s": float(opts.get("hold_s") or 0.0)}
+            "hold_s": float(opts.get("hold_s") or 0.0),
+            "crop_jitter": list(opts.get("crop_jitter") or [0, 0])}
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
                     cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
-                    hold_s=None, out=None, **changes):
+                    hold_s=None, crop_jitter=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives.
-    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration`` and ``hold_s`` default to
+    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s`` and
+    ``crop_jitter`` default to
     what the run folder
     ``out`` records when it holds a run (so a resume keeps them), else to the preset's (the
     calibrated threshold is not applied)."""
@@ -432,18 +469,20 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
         apply_calibration = rec.get("apply_calibration", False)
     if hold_s is None:
         hold_s = rec.get("hold_s", 0.0)
+    if crop_jitter is None:
+        crop_jitter = rec.get("crop_jitter", CROP_JITTER[preset])
     opts = {"data": None if data is None else str(data), "model": model,
             "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer),
             "calib_episodes": int(calib_episodes), "apply_calibration": bool(apply_calibration),
-            "hold_s": float(hold_s)}
+            "hold_s": float(hold_s), "crop_jitter": list(crop_jitter)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
 
 
 __all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
-           "CALIB_STRIDE", "class_balance", "calibration_episodes", "check_cameras",
+           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "calibration_episodes", "check_cameras",
            "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
            "task_and_config", "threshold_of", "hold_of"]

@@ -1,0 +1,187 @@
+"""What happens before a pedestrian collision in the closed loop (issue 8 diagnosis): suite
+episodes driven by a frozen agent with an observation pipeline, step by step, with what the
+agent's route channel showed beside the ground-truth route.
+
+Per step it records the ego's speed and acceleration action, the route channel's IoU against
+the privileged route (1.0 when the pipeline keeps it), the distance along the route to the
+nearest on-road pedestrian within the reward's corridor (`hazard_distances`, the hazard the
+privileged agent learned to slow for) and the desired speed it implies.
+
+For every pedestrian collision it reports the pedestrian's place in the ego frame at impact,
+the speed, and over the ``--window-s`` seconds before: the mean route IoU, the share of steps
+in which the pedestrian's BEV cell lay on the agent's route channel and on the true route, the
+nearest hazard distance, the mean acceleration action and the speed at the window's start.
+Per episode it also summarises *encounters*: steps with an on-road pedestrian within 10 m
+ahead on the route (mean and minimum speed there, the share of those steps whose pedestrian
+lies on the agent's route channel). Same suite episode, same seed: the scene is the same
+until the agents' driving diverges, so two pipelines can be compared episode by episode.
+
+    python tools/collision_trace.py --agent roach-cpu-s0 --obs pred_route --episode 4,8 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+ENCOUNTER_M = 10.0
+
+
+def _ped_cells(env) -> tuple[np.ndarray, np.ndarray]:
+    """(ego-frame xy (n, 2) of every pedestrian, their BEV pixels (n, 2) as int (u, v))."""
+    from bevkit.geometry import world_to_ego
+    ego = env.world.ego
+    xy = world_to_ego(env.world.peds.xy, ego.position, ego.heading) if len(env.world.peds.xy) \
+        else np.zeros((0, 2))
+    return xy, np.floor(env.grid.ego_to_px(xy) + 0.5).astype(int)
+
+
+def _on(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Whether each pixel (u, v) lies inside the raster and on ``mask`` (> 0.5)."""
+    n = mask.shape[0]
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < n) & (uv[:, 1] >= 0) & (uv[:, 1] < n)
+    out = np.zeros(len(uv), bool)
+    out[ok] = mask[uv[ok, 1], uv[ok, 0]] > 0.5
+    return out
+
+
+def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
+                  max_steps=None, window_s: float = 3.0) -> dict:
+    from bevkit.agents import load_agent
+    from bevkit.env.roach_env import desired_speed, hazard_distances
+    from bevkit.eval.drive import start_episode, suite_episodes
+    from bevkit.render.bev import LAYER_INDEX
+    agent = load_agent(agent_ref, obs)
+    episode = suite_episodes(suite)[index]
+    env, o, info = start_episode(agent, episode, obs, models, max_steps=max_steps)
+    ch = env.pipeline.channel_names
+    has_route = "route" in ch
+    rows, collisions, done, step = [], [], False, 0
+    recent = collections.deque(maxlen=max(1, int(round(window_s / env.cfg.sim.dt))) + 1)
+    while not done:
+        a = agent.act(o)
+        o, r, term, trunc, info = env.step(a)
+        step += 1
+        w = env.world
+        true_route = env._layers[LAYER_INDEX["route"]] > 0
+        seen_route = (o["bev"][ch.index("route")] > 127) if has_route else \
+            np.zeros_like(true_route)
+        union = (true_route | seen_route).sum()
+        ped_xy, ped_uv = _ped_cells(env)
+        hz = hazard_distances(w)
+        near = np.flatnonzero(np.asarray(w.peds.on_road, bool)
+                              & (ped_xy[:, 0] > 0) & (np.hypot(*ped_xy.T) < ENCOUNTER_M)) \
+            if len(ped_xy) else np.zeros(0, int)
+        rows.append({"step": step, "t": round(step * env.cfg.sim.dt, 2),
+                     "speed": round(float(w.ego.speed), 3), "acc": round(float(a[0]), 3),
+                     "steer": round(float(a[1]), 3),
+                     "route_iou": round(float((true_route & seen_route).sum() / union), 4)
+                     if union else 1.0,
+                     "ped_d": round(hz["pedestrian"], 2) if np.isfinite(hz["pedestrian"])
+                     else None,
+                     "v_des": round(desired_speed(hz), 3),
+                     "ped_near": int(len(near)),
+                     "near_on_seen_route": int(_on(seen_route, ped_uv[near]).any())
+                     if len(near) else 0,
+                     "near_on_true_route": int(_on(true_route, ped_uv[near]).any())
+                     if len(near) else 0})
+        recent.append((ped_uv, seen_route, true_route))
+        for e in info.get("events", []):
+            if e["type"] == "collision_pedestrian":
+                k = int(e["other"])
+                # where the struck pedestrian stood in each of the window's frames
+                cell = [(_on(sr, uv[k:k + 1])[0], _on(tr, uv[k:k + 1])[0])
+                        for uv, sr, tr in recent if k < len(uv)]
+                collisions.append({"step": step, "t": rows[-1]["t"], "ped": k,
+                                   "ego_frame_xy": [round(float(v), 2) for v in ped_xy[k]],
+                                   "ped_on_road": bool(np.asarray(w.peds.on_road)[k]),
+                                   "speed": rows[-1]["speed"],
+                                   "on_seen_route": round(float(np.mean([c[0] for c in cell])), 3),
+                                   "on_true_route": round(float(np.mean([c[1] for c in cell])), 3)})
+        done = term or trunc
+    return {"agent": agent.name, "obs": obs, "suite": suite, "episode": index,
+            "town": episode["town"], "seed": episode["seed"], "dt": env.cfg.sim.dt,
+            "steps": rows, "collisions": collisions}
+
+
+def summarise(tr: dict, window_s: float) -> dict:
+    rows = tr["steps"]
+    n_win = max(1, int(round(window_s / tr["dt"])))
+    out = []
+    for c in tr["collisions"]:
+        i = c["step"] - 1
+        lo = max(0, i - n_win)
+        win = rows[lo:i + 1]
+        d = [r["ped_d"] for r in win if r["ped_d"] is not None]
+        out.append({"t": c["t"], "speed": c["speed"], "ego_frame_xy": c["ego_frame_xy"],
+                    "ped_on_road": c["ped_on_road"],
+                    "struck_on_seen_route": c["on_seen_route"],
+                    "struck_on_true_route": c["on_true_route"],
+                    "speed_at_window_start": win[0]["speed"],
+                    "mean_acc": round(float(np.mean([r["acc"] for r in win])), 3),
+                    "mean_route_iou": round(float(np.mean([r["route_iou"] for r in win])), 3),
+                    "near_on_seen_route": round(float(np.mean([r["near_on_seen_route"]
+                                                               for r in win])), 3),
+                    "near_on_true_route": round(float(np.mean([r["near_on_true_route"]
+                                                               for r in win])), 3),
+                    "min_ped_d": min(d) if d else None,
+                    "min_v_des": round(min(r["v_des"] for r in win), 3)})
+    enc = [r for r in rows if r["ped_near"] and r["near_on_true_route"]]
+    return {"agent": tr["agent"], "obs": tr["obs"], "episode": tr["episode"],
+            "town": tr["town"], "seed": tr["seed"], "steps": len(rows),
+            "mean_route_iou": round(float(np.mean([r["route_iou"] for r in rows])), 3),
+            "encounters": {"steps": len(enc),
+                           "mean_speed": round(float(np.mean([r["speed"] for r in enc])), 3)
+                           if enc else None,
+                           "seen_on_route": round(float(np.mean([r["near_on_seen_route"]
+                                                                 for r in enc])), 3)
+                           if enc else None},
+            "pedestrian_collisions": out}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--agent", required=True)
+    p.add_argument("--obs", default="pred_route", help="observation pipeline (default pred_route)")
+    p.add_argument("--suite", default="endless-cpu")
+    p.add_argument("--episode", default="0", help="suite episode indices, comma-separated")
+    p.add_argument("--models", help="KIND=PATH,... checkpoints over the defaults")
+    p.add_argument("--max-steps", type=int, help="cut each episode short (a smoke run)")
+    p.add_argument("--window-s", type=float, default=3.0)
+    p.add_argument("--csv", help="folder for one per-step CSV per episode")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    res = []
+    for i in (int(x) for x in args.episode.split(",")):
+        tr = trace_episode(args.agent, args.obs, args.suite, i, args.models, args.max_steps,
+                           args.window_s)
+        if args.csv:
+            Path(args.csv).mkdir(parents=True, exist_ok=True)
+            f = Path(args.csv) / f"{tr['agent']}-{args.obs}-ep{i}.csv"
+            with open(f, "w", newline="") as fh:
+                wr = csv.DictWriter(fh, fieldnames=list(tr["steps"][0]))
+                wr.writeheader()
+                wr.writerows(tr["steps"])
+        s = summarise(tr, args.window_s)
+        res.append(s)
+        if not args.json:
+            print(f"{s['agent']} {s['obs']} ep {i} {s['town']} seed {s['seed']}: route IoU "
+                  f"{s['mean_route_iou']}, {len(s['pedestrian_collisions'])} pedestrian "
+                  f"collision(s), encounters {s['encounters']}")
+            for c in s["pedestrian_collisions"]:
+                print("   ", c)
+    if args.json:
+        print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
