@@ -346,11 +346,18 @@ def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_p
     pred = tool.trace_episode(str(tmp_path / "agent"), "pred_route", "endless-tiny", 0,
                               models={"route": models["route"]}, max_steps=5)
     assert all(0.0 <= r["route_iou"] <= 1.0 for r in pred["steps"])
+    assert all(r["acc_seen"] == r["acc"] for r in pred["steps"])   # it drives on what it sees
+    # driven on the truth: the same trajectory as the privileged run, the swap only asked
+    both = tool.trace_episode(str(tmp_path / "agent"), "pred_route", "endless-tiny", 0,
+                              models={"route": models["route"]}, max_steps=5,
+                              drive_on_truth=True)
+    assert [r["speed"] for r in both["steps"]] == [r["speed"] for r in gt["steps"]]
+    assert [r["acc"] for r in both["steps"]] == [r["acc"] for r in gt["steps"]]
     # the summary of a hand-made trace: a collision at step 4 with a 2-step window
     rows = [{"step": i + 1, "t": 0.1 * (i + 1), "speed": 4.0 - i, "acc": 0.5 - 0.25 * i,
              "route_iou": 1.0 - 0.1 * i, "ped_d": [None, 9.0, 6.0, 3.0][i], "v_des": 6.0 - i,
              "ped_near": int(i > 0), "near_on_seen_route": int(i == 3),
-             "near_on_true_route": int(i > 0)} for i in range(4)]
+             "near_on_true_route": int(i > 0), "acc_seen": 0.5} for i in range(4)]
     tr = {"agent": "a", "obs": "pred_route", "episode": 0, "town": "Town01", "seed": 1,
           "dt": 0.1, "steps": rows,
           "collisions": [{"step": 4, "t": 0.4, "ped": 0, "ego_frame_xy": [1.5, 0.2],
@@ -361,4 +368,9 @@ def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_p
     assert c["speed_at_window_start"] == 3.0 and c["min_ped_d"] == 3.0
     assert c["mean_route_iou"] == 0.8 and c["near_on_seen_route"] == 0.333
     assert c["near_on_true_route"] == 1.0 and c["min_v_des"] == 3.0
-    assert s["encounters"] == {"steps": 3, "mean_speed": 2.0, "seen_on_route": 0.333}
+    assert s["encounters"] == {"steps": 3, "mean_speed": 2.0, "mean_route_iou": 0.8,
+                               "seen_on_route": 0.333}
+    # braking at step 4 only (acc -0.25), where the swapped action (0.5) does not
+    assert s["actions"] == {"mean_abs_acc_change": 0.375, "encounter_mean_acc": 0.0,
+                            "encounter_mean_acc_seen": 0.5, "encounter_brakes": 1,
+                            "brakes_kept": 0.0}

@@ -16,7 +16,13 @@ ahead on the route (mean and minimum speed there, the share of those steps whose
 lies on the agent's route channel). Same suite episode, same seed: the scene is the same
 until the agents' driving diverges, so two pipelines can be compared episode by episode.
 
+``--drive-on-truth`` removes the divergence: the agent drives on the privileged stack and the
+action it would take on the pipeline's observation of the very same state is recorded beside
+it (``acc_seen``, ``steer_seen``), so the swap's effect on each decision -- braking for a
+pedestrian in particular -- is measured paired, without waiting for rare collisions.
+
     python tools/collision_trace.py --agent roach-cpu-s0 --obs pred_route --episode 4,8 --json
+    python tools/collision_trace.py --agent roach-cpu-s0 --obs pred_route --drive-on-truth --json
 """
 
 from __future__ import annotations
@@ -54,20 +60,33 @@ def _on(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
-                  max_steps=None, window_s: float = 3.0) -> dict:
+                  max_steps=None, window_s: float = 3.0, drive_on_truth: bool = False) -> dict:
+    """One suite episode, per step (module docstring). ``drive_on_truth``: the agent drives on
+    the privileged stack (its pipeline must keep the privileged channel names) and the action
+    it would take on the pipeline's observation of the same state is recorded beside it
+    (``acc_seen``, ``steer_seen``): the swap's effect on the decision, with no divergence."""
     from bevkit.agents import load_agent
     from bevkit.env.roach_env import desired_speed, hazard_distances
     from bevkit.eval.drive import start_episode, suite_episodes
+    from bevkit.env.pipelines import Pipeline
     from bevkit.render.bev import LAYER_INDEX
     agent = load_agent(agent_ref, obs)
     episode = suite_episodes(suite)[index]
     env, o, info = start_episode(agent, episode, obs, models, max_steps=max_steps)
     ch = env.pipeline.channel_names
+    if drive_on_truth and env.pipeline.signature != Pipeline("privileged").signature:
+        raise SystemExit(f"--drive-on-truth needs a pipeline with the privileged channels; "
+                         f"{obs} has {ch}")
     has_route = "route" in ch
     rows, collisions, done, step = [], [], False, 0
     recent = collections.deque(maxlen=max(1, int(round(window_s / env.cfg.sim.dt))) + 1)
     while not done:
-        a = agent.act(o)
+        a_seen = agent.act(o)
+        if drive_on_truth:      # the ground-truth stack drives; the swapped one is only asked
+            a = agent.act({"bev": (env.history.stack() * 255.0 + 0.5).astype(np.uint8),
+                           "measurements": o["measurements"]})
+        else:
+            a = a_seen
         o, r, term, trunc, info = env.step(a)
         step += 1
         w = env.world
@@ -83,6 +102,8 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
         rows.append({"step": step, "t": round(step * env.cfg.sim.dt, 2),
                      "speed": round(float(w.ego.speed), 3), "acc": round(float(a[0]), 3),
                      "steer": round(float(a[1]), 3),
+                     "acc_seen": round(float(a_seen[0]), 3),
+                     "steer_seen": round(float(a_seen[1]), 3),
                      "route_iou": round(float((true_route & seen_route).sum() / union), 4)
                      if union else 1.0,
                      "ped_d": round(hz["pedestrian"], 2) if np.isfinite(hz["pedestrian"])
@@ -92,7 +113,9 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
                      "near_on_seen_route": int(_on(seen_route, ped_uv[near]).any())
                      if len(near) else 0,
                      "near_on_true_route": int(_on(true_route, ped_uv[near]).any())
-                     if len(near) else 0})
+                     if len(near) else 0,
+                     "ped_collision": sum(e["type"] == "collision_pedestrian"
+                                          for e in info.get("events", []))})
         recent.append((ped_uv, seen_route, true_route))
         for e in info.get("events", []):
             if e["type"] == "collision_pedestrian":
@@ -134,17 +157,36 @@ def summarise(tr: dict, window_s: float) -> dict:
                                                                for r in win])), 3),
                     "min_ped_d": min(d) if d else None,
                     "min_v_des": round(min(r["v_des"] for r in win), 3)})
-    enc = [r for r in rows if r["ped_near"] and r["near_on_true_route"]]
     return {"agent": tr["agent"], "obs": tr["obs"], "episode": tr["episode"],
-            "town": tr["town"], "seed": tr["seed"], "steps": len(rows),
-            "mean_route_iou": round(float(np.mean([r["route_iou"] for r in rows])), 3),
-            "encounters": {"steps": len(enc),
-                           "mean_speed": round(float(np.mean([r["speed"] for r in enc])), 3)
-                           if enc else None,
-                           "seen_on_route": round(float(np.mean([r["near_on_seen_route"]
-                                                                 for r in enc])), 3)
-                           if enc else None},
+            "town": tr["town"], "seed": tr["seed"], **row_stats(rows),
             "pedestrian_collisions": out}
+
+
+def _mean(values, nd: int = 3):
+    return round(float(np.mean(values)), nd) if len(values) else None
+
+
+def row_stats(rows) -> dict:
+    """Route IoU, encounters (an on-road pedestrian within 10 m ahead, on the true route) and
+    the swap's effect on the acceleration action, over any list of step rows (one episode's,
+    or several pooled)."""
+    enc = [r for r in rows if r["ped_near"] and r["near_on_true_route"]]
+    braking = [r for r in enc if r["acc"] < 0]
+    return {"steps": len(rows),
+            "mean_route_iou": _mean([r["route_iou"] for r in rows]),
+            "encounters": {"steps": len(enc),
+                           "mean_speed": _mean([r["speed"] for r in enc]),
+                           "mean_route_iou": _mean([r["route_iou"] for r in enc]),
+                           "seen_on_route": _mean([r["near_on_seen_route"] for r in enc])},
+            "actions": {"mean_abs_acc_change": _mean([abs(r["acc_seen"] - r["acc"])
+                                                      for r in rows], 4),
+                        "encounter_mean_acc": _mean([r["acc"] for r in enc]),
+                        "encounter_mean_acc_seen": _mean([r["acc_seen"] for r in enc]),
+                        # of the encounter steps the driving action brakes in, the share in
+                        # which the action on the swapped observation brakes too
+                        "encounter_brakes": len(braking),
+                        "brakes_kept": _mean([r["acc_seen"] < 0 for r in braking])},
+            "pedestrian_collision_steps": int(sum(r.get("ped_collision", 0) for r in rows))}
 
 
 def main(argv=None) -> int:
@@ -152,34 +194,46 @@ def main(argv=None) -> int:
     p.add_argument("--agent", required=True)
     p.add_argument("--obs", default="pred_route", help="observation pipeline (default pred_route)")
     p.add_argument("--suite", default="endless-cpu")
-    p.add_argument("--episode", default="0", help="suite episode indices, comma-separated")
+    p.add_argument("--episode", default="all",
+                   help="suite episode indices, comma-separated (default: all)")
     p.add_argument("--models", help="KIND=PATH,... checkpoints over the defaults")
     p.add_argument("--max-steps", type=int, help="cut each episode short (a smoke run)")
     p.add_argument("--window-s", type=float, default=3.0)
+    p.add_argument("--drive-on-truth", action="store_true",
+                   help="drive on the privileged stack; record the action on the pipeline's "
+                        "observation of the same state beside it")
     p.add_argument("--csv", help="folder for one per-step CSV per episode")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    res = []
-    for i in (int(x) for x in args.episode.split(",")):
+    res, pooled = [], []
+    from bevkit.eval.drive import suite_episodes
+    n = len(suite_episodes(args.suite))
+    for i in (range(n) if args.episode == "all" else (int(x) for x in args.episode.split(","))):
         tr = trace_episode(args.agent, args.obs, args.suite, i, args.models, args.max_steps,
-                           args.window_s)
+                           args.window_s, args.drive_on_truth)
         if args.csv:
             Path(args.csv).mkdir(parents=True, exist_ok=True)
-            f = Path(args.csv) / f"{tr['agent']}-{args.obs}-ep{i}.csv"
+            how = "-truth-drives" if args.drive_on_truth else ""
+            f = Path(args.csv) / f"{tr['agent']}-{args.obs}{how}-ep{i}.csv"
             with open(f, "w", newline="") as fh:
                 wr = csv.DictWriter(fh, fieldnames=list(tr["steps"][0]))
                 wr.writeheader()
                 wr.writerows(tr["steps"])
         s = summarise(tr, args.window_s)
         res.append(s)
+        pooled += tr["steps"]
         if not args.json:
             print(f"{s['agent']} {s['obs']} ep {i} {s['town']} seed {s['seed']}: route IoU "
                   f"{s['mean_route_iou']}, {len(s['pedestrian_collisions'])} pedestrian "
                   f"collision(s), encounters {s['encounters']}")
             for c in s["pedestrian_collisions"]:
                 print("   ", c)
+    out = {"episodes": res, "pooled": row_stats(pooled),
+           "pedestrian_collisions": sum(len(s["pedestrian_collisions"]) for s in res)}
     if args.json:
-        print(json.dumps(res, indent=1))
+        print(json.dumps(out, indent=1))
+    else:
+        print("pooled:", out["pooled"])
     return 0
 
 
