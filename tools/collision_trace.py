@@ -2,7 +2,8 @@
 episodes driven by a frozen agent with an observation pipeline, step by step, with what the
 agent's route channel showed beside the ground-truth route.
 
-Per step it records the ego's speed and acceleration action, the route channel's IoU against
+Per step it records the ego's speed, acceleration and steer actions, its lateral offset and
+heading error against the true route (`route_frame`), the route channel's IoU against
 the privileged route (1.0 when the pipeline keeps it), the distance along the route to the
 nearest on-road pedestrian within the reward's corridor (`hazard_distances`, the hazard the
 privileged agent learned to slow for) and the desired speed it implies.
@@ -66,7 +67,7 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
     it would take on the pipeline's observation of the same state is recorded beside it
     (``acc_seen``, ``steer_seen``): the swap's effect on the decision, with no divergence."""
     from bevkit.agents import load_agent
-    from bevkit.env.roach_env import desired_speed, hazard_distances
+    from bevkit.env.roach_env import desired_speed, hazard_distances, route_frame
     from bevkit.eval.drive import start_episode, suite_episodes
     from bevkit.env.pipelines import Pipeline
     from bevkit.render.bev import LAYER_INDEX
@@ -95,13 +96,15 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
             np.zeros_like(true_route)
         union = (true_route | seen_route).sum()
         ped_xy, ped_uv = _ped_cells(env)
-        hz = hazard_distances(w)
+        s_route, lat, herr = route_frame(w)
+        hz = hazard_distances(w, s_route)
         near = np.flatnonzero(np.asarray(w.peds.on_road, bool)
                               & (ped_xy[:, 0] > 0) & (np.hypot(*ped_xy.T) < ENCOUNTER_M)) \
             if len(ped_xy) else np.zeros(0, int)
         rows.append({"step": step, "t": round(step * env.cfg.sim.dt, 2),
                      "speed": round(float(w.ego.speed), 3), "acc": round(float(a[0]), 3),
                      "steer": round(float(a[1]), 3),
+                     "lat": round(lat, 3), "heading_err": round(herr, 4),
                      "acc_seen": round(float(a_seen[0]), 3),
                      "steer_seen": round(float(a_seen[1]), 3),
                      "route_iou": round(float((true_route & seen_route).sum() / union), 4)
@@ -126,7 +129,7 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
                 collisions.append({"step": step, "t": rows[-1]["t"], "ped": k,
                                    "ego_frame_xy": [round(float(v), 2) for v in ped_xy[k]],
                                    "ped_on_road": bool(np.asarray(w.peds.on_road)[k]),
-                                   "speed": rows[-1]["speed"],
+                                   "speed": rows[-1]["speed"], "lat": rows[-1]["lat"],
                                    "on_seen_route": round(float(np.mean([c[0] for c in cell])), 3),
                                    "on_true_route": round(float(np.mean([c[1] for c in cell])), 3)})
         done = term or trunc
@@ -144,7 +147,9 @@ def summarise(tr: dict, window_s: float) -> dict:
         lo = max(0, i - n_win)
         win = rows[lo:i + 1]
         d = [r["ped_d"] for r in win if r["ped_d"] is not None]
-        out.append({"t": c["t"], "speed": c["speed"], "ego_frame_xy": c["ego_frame_xy"],
+        out.append({"t": c["t"], "speed": c["speed"], "lat": c.get("lat"),
+                    "max_abs_lat": round(max(abs(r.get("lat", 0.0)) for r in win), 3),
+                    "ego_frame_xy": c["ego_frame_xy"],
                     "ped_on_road": c["ped_on_road"],
                     "struck_on_seen_route": c["on_seen_route"],
                     "struck_on_true_route": c["on_true_route"],

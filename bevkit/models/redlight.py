@@ -33,7 +33,8 @@ and fed through the same backbone; their features follow the cameras' in the hea
 (`FAR_LIGHT_CROP`) holds the ego's own far-side light magnified 5/3 (1:1 in sessions 8-9,
 `FAR_LIGHT_CROP_1TO1`), which the 160x80 whole-camera view shrinks to about 1.5 px. A model
 with crops takes its cameras at the recorded size (``RedLightConfig.camera_size``) and resizes
-the whole views itself.
+the whole views itself. ``forward(images, crop_shift)`` moves each frame's boxes by whole pixels
+(training's crop jitter, `bevkit.train.redlight`); inference cuts them where the config says.
 
 Cameras: ``paper`` reads ``cam_front`` (the thesis' input); ``cpu`` and ``tiny`` read
 ``cam_front`` and ``cam_right``, which ``--cameras cam_front,cam_right`` selects at any preset: a

@@ -449,10 +449,8 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder) lets the task count the train split's positives.
     ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s`` and
-    ``crop_jitter`` default to
-    what the run folder
-    ``out`` records when it holds a run (so a resume keeps them), else to the preset's (the
-    calibrated threshold is not applied)."""
+    ``crop_jitter`` default to what the run folder ``out`` records when it holds a run (so a
+    resume keeps them), else to the preset's (the calibrated threshold is not applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     rec = recorded_choices(out)
