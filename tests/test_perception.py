@@ -374,3 +374,15 @@ def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_p
     assert s["actions"] == {"mean_abs_acc_change": 0.375, "encounter_mean_acc": 0.0,
                             "encounter_mean_acc_seen": 0.5, "encounter_brakes": 1,
                             "brakes_kept": 0.0}
+
+
+def test_route_left_offset_is_the_mean_column_shift_in_metres():
+    from bevkit.geometry import BevGrid
+    tool = _tool("collision_trace")
+    grid = BevGrid(48, 48 / 38.4)                  # the tiny raster: 1.25 px per m
+    true = np.zeros((48, 48), bool)
+    true[:, 20:24] = True                          # a straight route
+    seen = np.roll(true, -5, axis=1)               # drawn 5 px to the left
+    assert tool.route_left_offset_m(seen, true, grid) == 4.0
+    assert tool.route_left_offset_m(true, true, grid) == 0.0
+    assert tool.route_left_offset_m(np.zeros_like(true), true, grid) is None

@@ -4,7 +4,8 @@ agent's route channel showed beside the ground-truth route.
 
 Per step it records the ego's speed, acceleration and steer actions, its lateral offset and
 heading error against the true route (`route_frame`), the route channel's IoU against
-the privileged route (1.0 when the pipeline keeps it), the distance along the route to the
+the privileged route (1.0 when the pipeline keeps it) and how far left of it the channel lies
+3-15 m ahead (``route_left_m``, right negative), the distance along the route to the
 nearest on-road pedestrian within the reward's corridor (`hazard_distances`, the hazard the
 privileged agent learned to slow for) and the desired speed it implies.
 
@@ -60,6 +61,20 @@ def _on(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out
 
 
+def route_left_offset_m(seen: np.ndarray, true: np.ndarray, grid, ahead=(3.0, 15.0)):
+    """How far left (m, ego frame; right negative) the route channel's pixels lie of the true
+    route's, on average over the BEV rows ``ahead`` metres in front of the ego that hold both
+    (None when none does)."""
+    v0 = grid.origin_uv[1]
+    rows = np.arange(int(v0 - ahead[1] * grid.px_per_m), int(v0 - ahead[0] * grid.px_per_m) + 1)
+    cols = np.arange(seen.shape[1])
+    diffs = []
+    for v in rows:
+        if 0 <= v < seen.shape[0] and seen[v].any() and true[v].any():
+            diffs.append(cols[true[v]].mean() - cols[seen[v]].mean())   # u grows to the right
+    return round(float(np.mean(diffs)) / grid.px_per_m, 3) if diffs else None
+
+
 def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
                   max_steps=None, window_s: float = 3.0, drive_on_truth: bool = False) -> dict:
     """One suite episode, per step (module docstring). ``drive_on_truth``: the agent drives on
@@ -109,6 +124,7 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
                      "steer_seen": round(float(a_seen[1]), 3),
                      "route_iou": round(float((true_route & seen_route).sum() / union), 4)
                      if union else 1.0,
+                     "route_left_m": route_left_offset_m(seen_route, true_route, env.grid),
                      "ped_d": round(hz["pedestrian"], 2) if np.isfinite(hz["pedestrian"])
                      else None,
                      "v_des": round(desired_speed(hz), 3),
