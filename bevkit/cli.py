@@ -220,6 +220,7 @@ def cmd_train_supervised(args) -> int:
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
+        init=args.init,
         num_workers=args.workers)
     summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=device)
     from bevkit.train.supervised import is_main
@@ -464,6 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="wall budget across resumes (0: none)")
         p.add_argument("--batch-size", type=_positive(int))
         p.add_argument("--lr", type=_positive(float), help="peak learning rate")
+        p.add_argument("--init", metavar="RUN",
+                       help="start from the best weights of RUN, a run of the same model "
+                            "(fine-tuning; a resume keeps its own weights)")
         p.add_argument("--threads", type=_positive(int), help="torch CPU threads")
         p.add_argument("--workers", type=_non_negative(int), help="DataLoader worker processes")
         p.add_argument("--seed", type=int)

@@ -655,3 +655,27 @@ def test_ablate_tool_scores_grey_inputs_and_moved_boxes_with_the_same_weights():
                                                         crops=())).eval()
     g = tool.grey_variants(right_only, x[:, 1:])
     assert set(g) == {"as_recorded", "right_camera_grey"}
+
+
+def test_init_starts_a_run_from_another_runs_weights_and_refuses_another_model(data, run2,
+                                                                              tmp_path):
+    from bevkit.train.supervised import init_weights, load_state
+    task, _ = T.task_and_config("tiny", out=tmp_path / "new")
+    model = task.build_model()
+    init_weights(model, run2, task, task.model_config(model))
+    want = load_state(run2)
+    assert all(torch.equal(v, want[k]) for k, v in model.state_dict().items())
+    # a model of other cameras, or another task, is refused before anything is trained
+    front, _ = T.task_and_config("tiny", cameras=["cam_front"], out=tmp_path / "front")
+    m = front.build_model()
+    with pytest.raises(BevkitError, match=r"model config differs from this run's in \['cameras'"):
+        init_weights(m, run2, front, front.model_config(m))
+    from bevkit.train import route as RT
+    rt, _ = RT.task_and_config("tiny")
+    with pytest.raises(BevkitError, match="not a 'route' model"):
+        init_weights(rt.build_model(), run2, rt, {})
+    # from the command line: the run records where it started
+    out = tmp_path / "fine"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 2, "--calib-episodes", 1, "--init", run2)
+    assert json.loads((out / "train.json").read_text())["train"]["init"] == str(run2)

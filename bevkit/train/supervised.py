@@ -13,6 +13,8 @@ augments, computes the loss and accumulates the validation metric; the loop does
 - batches: `RowGroupShuffleSampler` with ``shuffle_window`` = 32 shuffles the frames of 32
   random row groups together (a row group is ~6 s of one episode), so a batch mixes places,
   towns and weathers while each group is still read once (the reader caches the window);
+- ``init``: a fresh run may start from another run's ``best.pt`` (same task and model config;
+  fine-tuning, `bevkit train ... --init RUN`); the schedule and optimiser start anew;
 - resume: ``last.pt`` holds model, optimiser, step, elapsed time, RNG states and the curve; the
   sampler order is a pure function of (seed, epoch), so a resumed run skips exactly the batches
   it had consumed and sees the same data in the same order;
@@ -75,6 +77,9 @@ class TrainConfig:
     num_workers: int = 0
     threads: int = 2
     seed: int = 0
+    # a run folder of the same task and model config whose best.pt starts a new run
+    # (fine-tuning); a resume takes its weights from last.pt instead
+    init: str | None = None
     options: dict = dataclasses.field(default_factory=dict)   # task-specific (classes, ...)
 
     def to_dict(self) -> dict:
@@ -441,6 +446,10 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         torch.set_rng_state(saved["torch_rng"])
         if progress and is_main():
             print(f"resuming {out} at step {state['step']}", flush=True)
+    elif cfg.init:
+        init_weights(model, cfg.init, task, run["model_config"])
+        if progress and is_main():
+            print(f"starting from the weights of {cfg.init}", flush=True)
     if is_main():
         (out / "train.json").write_text(json.dumps({**run, "git_revision": git_revision()},
                                                    indent=2, sort_keys=True))
@@ -658,6 +667,19 @@ def load_weights(model, folder: Path, who: str):
     return model
 
 
+def init_weights(model, init, task: Task, model_config: dict) -> None:
+    """Load the best weights of the run folder ``init`` into a new run's ``model``; refused
+    clearly when that run is of another task or model config."""
+    folder, rec = read_record(init, task.name)
+    was = task.canonical_model_config(rec.get("model_config") or {})
+    if was != json.loads(json.dumps(model_config)):
+        diff = sorted(k for k in set(was) | set(model_config)
+                      if was.get(k) != json.loads(json.dumps(model_config)).get(k))
+        raise BevkitError(f"--init {init}: its model config differs from this run's in {diff}; "
+                          "start from a run of the same model (the same preset and options)")
+    load_weights(model, folder, f"--init {folder}")
+
+
 def write_outputs(out: Path, stem: str, result: dict) -> None:
     """An evaluation's ``stem.json`` (the result without its table) and ``stem.md``."""
     out = Path(out)
@@ -672,6 +694,6 @@ def default_threads() -> int:
 
 
 __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read_record",
-           "load_state", "load_weights", "write_outputs", "dataset_fingerprint", "save_best",
-           "write_curve", "is_distributed", "rank", "world_size", "is_main", "setup_distributed",
+           "load_state", "load_weights", "init_weights", "write_outputs", "dataset_fingerprint",
+           "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main", "setup_distributed",
            "wrap_ddp", "agree", "mean_over_ranks", "from_main", "augment_rng"]
