@@ -146,8 +146,8 @@ def trace_episode(agent_ref: str, obs: str, suite: str, index: int, models=None,
                                    "ego_frame_xy": [round(float(v), 2) for v in ped_xy[k]],
                                    "ped_on_road": bool(np.asarray(w.peds.on_road)[k]),
                                    "speed": rows[-1]["speed"], "lat": rows[-1]["lat"],
-                                   "on_seen_route": round(float(np.mean([c[0] for c in cell])), 3),
-                                   "on_true_route": round(float(np.mean([c[1] for c in cell])), 3)})
+                                   "on_seen_route": _mean([c[0] for c in cell]),
+                                   "on_true_route": _mean([c[1] for c in cell])})
         done = term or trunc
     return {"agent": agent.name, "obs": obs, "suite": suite, "episode": index,
             "town": episode["town"], "seed": episode["seed"], "dt": env.cfg.sim.dt,
@@ -170,12 +170,10 @@ def summarise(tr: dict, window_s: float) -> dict:
                     "struck_on_seen_route": c["on_seen_route"],
                     "struck_on_true_route": c["on_true_route"],
                     "speed_at_window_start": win[0]["speed"],
-                    "mean_acc": round(float(np.mean([r["acc"] for r in win])), 3),
-                    "mean_route_iou": round(float(np.mean([r["route_iou"] for r in win])), 3),
-                    "near_on_seen_route": round(float(np.mean([r["near_on_seen_route"]
-                                                               for r in win])), 3),
-                    "near_on_true_route": round(float(np.mean([r["near_on_true_route"]
-                                                               for r in win])), 3),
+                    "mean_acc": _mean([r["acc"] for r in win]),
+                    "mean_route_iou": _mean([r["route_iou"] for r in win]),
+                    "near_on_seen_route": _mean([r["near_on_seen_route"] for r in win]),
+                    "near_on_true_route": _mean([r["near_on_true_route"] for r in win]),
                     "min_ped_d": min(d) if d else None,
                     "min_v_des": round(min(r["v_des"] for r in win), 3)})
     return {"agent": tr["agent"], "obs": tr["obs"], "episode": tr["episode"],

@@ -672,9 +672,9 @@ def init_weights(model, init, task: Task, model_config: dict) -> None:
     clearly when that run is of another task or model config."""
     folder, rec = read_record(init, task.name)
     was = task.canonical_model_config(rec.get("model_config") or {})
-    if was != json.loads(json.dumps(model_config)):
-        diff = sorted(k for k in set(was) | set(model_config)
-                      if was.get(k) != json.loads(json.dumps(model_config)).get(k))
+    want = json.loads(json.dumps(model_config))      # as a record holds it (lists, not tuples)
+    if was != want:
+        diff = sorted(k for k in set(was) | set(want) if was.get(k) != want.get(k))
         raise BevkitError(f"--init {init}: its model config differs from this run's in {diff}; "
                           "start from a run of the same model (the same preset and options)")
     load_weights(model, folder, f"--init {folder}")
@@ -695,5 +695,6 @@ def default_threads() -> int:
 
 __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read_record",
            "load_state", "load_weights", "init_weights", "write_outputs", "dataset_fingerprint",
-           "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main", "setup_distributed",
-           "wrap_ddp", "agree", "mean_over_ranks", "from_main", "augment_rng"]
+           "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main",
+           "setup_distributed", "wrap_ddp", "agree", "mean_over_ranks", "from_main",
+           "augment_rng"]
