@@ -549,6 +549,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "lateral perturbations")
     p.add_argument("--noise-longitudinal", type=float, default=0.2, help="share of episodes "
                    "with longitudinal perturbations")
+    p.add_argument("--driver", default="autopilot",
+                   help="who drives: autopilot (default) or frozen agents taking episodes in "
+                        "turn, e.g. roach-cpu-s0,roach-cpu-s1 (labels stay the autopilot's)")
+    p.add_argument("--driver-obs", default="",
+                   help="observation pipeline the agent drivers see (default: their own), "
+                        "e.g. pred_route")
+    p.add_argument("--models", default=None,
+                   help="perception checkpoints for --driver-obs: KIND=PATH,... (default: "
+                        "checkpoints/*-cpu; env BEVKIT_MODELS)")
     p.add_argument("--jpeg-quality", type=int, default=92, help="90-95")
     p.add_argument("--shard-mb", type=float, default=256.0, help="close a shard at this size")
     p.add_argument("--resume", action="store_true", help="require an existing dataset to resume")

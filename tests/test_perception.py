@@ -386,3 +386,94 @@ def test_route_left_offset_is_the_mean_column_shift_in_metres():
     assert tool.route_left_offset_m(seen, true, grid) == 4.0
     assert tool.route_left_offset_m(true, true, grid) == 0.0
     assert tool.route_left_offset_m(np.zeros_like(true), true, grid) is None
+
+
+# -------------------------------------------------------------------------------------------------
+# agents driving `bevkit collect` (DAgger-style data)
+# -------------------------------------------------------------------------------------------------
+def _toy_agent(folder, seed: int):
+    from bevkit.agents import save_agent
+    from bevkit.models.roach_policy import RoachPolicy
+    torch.manual_seed(seed)
+    save_agent(folder, RoachPolicy(15, 48, 6),
+               {"name": f"toy{seed}", "obs": "privileged", "preset": "tiny",
+                "env_preset": "tiny", "seed": seed})
+    return str(folder)
+
+
+def test_collect_driven_by_agents_on_a_predicted_route(models, tmp_path):
+    from bevkit.agents import load_agent
+    from bevkit.data.collect import episode_spec
+    from bevkit.data.drivers import resolve_drivers
+    from bevkit.data.tools import validate
+    from bevkit.env.roach_env import action_to_control
+    import pyarrow.parquet as pq
+    a, b = _toy_agent(tmp_path / "a", 1), _toy_agent(tmp_path / "b", 2)
+    chosen = {"route": models["route"]}
+    c = CollectConfig(towns=["Town01"], episodes=2, episode_s=2.0, preset="tiny",
+                      val_share=0.5, drivers=[a, b], driver_obs="pred_route",
+                      noise={"lateral_share": 0.0, "longitudinal_share": 0.0})
+    c.driver_models = resolve_drivers(c.drivers, c.driver_obs, chosen, c.sim_config())
+    assert set(c.driver_models) == {a, b}
+    assert {k for m in c.driver_models.values() for k in m} == {"route"}
+    root = tmp_path / "dagger"
+    collect(root, c, workers=1, progress=False, log=lambda s: None)
+    assert validate(root)["ok"]
+    meta = read_meta(root)
+    assert meta["collect"]["drivers"] == [a, b]
+    assert meta["collect"]["driver_obs"] == "pred_route"
+    from bevkit.data.tools import info
+    drivers = info(root)["drivers"]
+    assert sorted(drivers) == sorted([a, b])
+    assert all(d["episodes"] == 1 and d["frames"] == 20 for d in drivers.values())
+    eps = pq.read_table(root / "episodes.parquet").to_pylist()
+    # episode i is driven by drivers[i % 2] (one town): its first executed action is that
+    # agent's action on the pipeline's first observation, and differs from the autopilot label
+    for e in eps:
+        spec = episode_spec(c, e["episode_id"])
+        assert spec.driver == (a, b)[e["episode_id"]]
+        frames = pq.read_table(root / e["shard"]).slice(e["row_start"], e["row_count"])
+        env = RoachEnv(preset="tiny", obs="pred_route", training=True, models=chosen)
+        obs, _ = env.reset(options={"town": spec.town, "seed": spec.seed})
+        want = action_to_control(load_agent(spec.driver).act(obs))
+        row = frames.slice(0, 1).to_pylist()[0]
+        assert row["steer"] == pytest.approx(want.steer, abs=1e-6)
+        assert row["throttle"] == pytest.approx(want.throttle, abs=1e-6)
+        assert row["brake"] == pytest.approx(want.brake, abs=1e-6)
+        assert not any(frames.column("noisy").to_pylist())
+        exe = np.array([frames.column(k).to_numpy() for k in ("steer", "throttle", "brake")])
+        lab = np.array([frames.column(f"expert_{k}").to_numpy()
+                        for k in ("steer", "throttle", "brake")])
+        assert np.abs(exe - lab).max() > 0.05
+    # the same episode recorded again is the same bytes (deterministic with an agent driver)
+    from bevkit.data.collect import EpisodeRecorder
+    table, _ = EpisodeRecorder(c).record(episode_spec(c, 1))
+    e1 = [e for e in eps if e["episode_id"] == 1][0]
+    got = pq.read_table(root / e1["shard"]).slice(e1["row_start"], e1["row_count"])
+    assert got.equals(table.replace_schema_metadata(got.schema.metadata))
+    # resuming with other drivers is refused, nothing is touched
+    before = (root / "meta.json").read_bytes()
+    other = CollectConfig(**{**c.__dict__, "drivers": [a], "episodes": 3})
+    with pytest.raises(BevkitError, match="different config.*drivers"):
+        collect(root, other, workers=1, progress=False, log=lambda s: None)
+    assert (root / "meta.json").read_bytes() == before
+
+
+def test_collect_refuses_bad_drivers_before_any_episode(models, tmp_path, capsys):
+    from bevkit.cli import main
+    a = _toy_agent(tmp_path / "a", 1)
+    base = ["collect", "--out", str(tmp_path / "d"), "--episodes", "1", "--seconds", "1",
+            "--towns", "Town01", "--preset", "tiny", "--quiet"]
+    for extra, msg in (
+            (["--driver", str(tmp_path / "nobody")], "no agent"),
+            (["--driver", a, "--driver-obs", "no_road_lane"], "no_road_lane"),
+            (["--driver", a, "--driver-obs", "pred_route", "--models",
+              f"route={tmp_path / 'missing'}"], "route-generation transformer"),
+            (["--driver", f"autopilot,{a}"], "drives alone"),
+            (["--driver-obs", "pred_route"], "--driver-obs")):
+        assert main(base + extra) != 0
+        assert msg in capsys.readouterr().err
+        assert not (tmp_path / "d").exists()
+    assert main([x if x != "tiny" else "cpu" for x in base] + ["--driver", a]) != 0
+    assert "env preset" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

@@ -52,6 +52,7 @@ import numpy as np
 from bevkit import BevkitError, __version__
 from bevkit.config import Config, get_config
 from bevkit.data import schema as S
+from bevkit.data.drivers import AUTOPILOT, driver_of, make_driver, resolve_drivers
 from bevkit.data.noiser import EpisodeNoiser, NoiseConfig, episode_flags
 from bevkit.data.writer import (FrameBuffer, ShardWriter, encode_jpeg, pack_bev,
                                 read_shard_episodes, shard_entry, write_episodes_atomic,
@@ -79,12 +80,26 @@ class CollectConfig:
     shard_mb: float = 256.0
     end_on: list[str] = field(default_factory=lambda: list(END_ON))
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    # who drives (`bevkit.data.drivers`): the autopilot, or frozen agents in turn, seeing
+    # `driver_obs` ("" = each agent's own pipeline) with the checkpoints in `driver_models`
+    drivers: list[str] = field(default_factory=lambda: [AUTOPILOT])
+    driver_obs: str = ""
+    driver_models: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if isinstance(self.noise, dict):
             self.noise = NoiseConfig(**self.noise)
         if not self.towns:
             raise BevkitError("collect: give at least one town")
+        if not self.drivers or any(not str(d).strip() for d in self.drivers):
+            raise BevkitError("collect: --driver needs at least one name (autopilot or a "
+                              "trained agent, e.g. --driver roach-cpu-s0,roach-cpu-s1)")
+        if AUTOPILOT in self.drivers and len(self.drivers) > 1:
+            raise BevkitError("collect: --driver autopilot drives alone; collect the agents' "
+                              "episodes into their own dataset")
+        if self.driver_obs and self.drivers == [AUTOPILOT]:
+            raise BevkitError("collect: --driver-obs is the pipeline an agent driver sees; "
+                              "the autopilot reads the simulator (name agents with --driver)")
         if self.episodes < 0:
             raise BevkitError("collect: --episodes must be >= 0")
         if self.episode_s <= 0:
@@ -124,6 +139,7 @@ class EpisodeSpec:
     split: str
     noise_lateral: bool
     noise_longitudinal: bool
+    driver: str = AUTOPILOT
 
 
 def split_of(seed: int, index: int, val_share: float) -> str:
@@ -139,19 +155,27 @@ def episode_spec(c: CollectConfig, index: int) -> EpisodeSpec:
     seed = int(np.random.SeedSequence([int(c.seed), int(index)]).generate_state(1)[0])
     lat, lon = episode_flags(c.seed, index, c.noise)
     return EpisodeSpec(int(index), c.towns[index % len(c.towns)], seed,
-                       split_of(c.seed, index, c.val_share), lat, lon)
+                       split_of(c.seed, index, c.val_share), lat, lon,
+                       driver_of(c.drivers, c.towns, index))
 
 
 # ---------------------------------------------------------------------------------------------
 # one episode
 
 class EpisodeRecorder:
-    """Per-process caches (BEV renderers per town) and the frame loop."""
+    """Per-process caches (BEV renderers per town, drivers) and the frame loop."""
 
     def __init__(self, c: CollectConfig):
         self.c = c
         self.cfg = c.sim_config()
         self._bev = {}
+        self._drivers = {}
+
+    def _driver(self, name: str):
+        if name not in self._drivers:
+            self._drivers[name] = make_driver(name, self.c.driver_obs,
+                                              self.c.driver_models.get(name, {}), self.cfg)
+        return self._drivers[name]
 
     def _bev_renderer(self, town):
         from bevkit.geometry import BevGrid
@@ -165,9 +189,9 @@ class EpisodeRecorder:
         """-> (pyarrow Table of the frames, episode row without shard fields)."""
         from bevkit.data.autopilot import INFRACTIONS, Autopilot
         from bevkit.render.scene import CameraRenderer
-        from bevkit.sim.world import World
         c, cfg = self.c, self.cfg
-        world = World(spec.town, cfg, seed=spec.seed, training=True)
+        driver = self._driver(spec.driver)
+        world = driver.start(spec.town, spec.seed, cfg)
         cams = CameraRenderer(world.town, seed=spec.seed)   # fresh: no weather-map history
         bev = self._bev_renderer(world.town)
         pilot = Autopilot(cfg)
@@ -184,8 +208,9 @@ class EpisodeRecorder:
             snap = world.snapshot()
             layers = bev.layers(snap)
             imgs = cams.render(snap, world.weather)
-            clean = pilot(world)
-            ex, pert = noiser(clean, float(world.ego.speed), float(world.t))
+            clean = pilot(world)           # the label, whoever drives
+            ex, pert = noiser(driver.control(world, clean), float(world.ego.speed),
+                              float(world.t))
             ex = ex.clipped()
             noisy += bool(pert.any)
             buf.append(self._row(spec, k, world, snap, layers, imgs, clean, ex, pert, events))
@@ -756,10 +781,16 @@ def cli_collect(args) -> int:
     else:
         n = episodes_for_hours(float(args.hours), float(args.seconds))
     noise = NoiseConfig(lateral_share=args.noise_lateral, longitudinal_share=args.noise_longitudinal)
+    drivers = [d.strip() for d in str(getattr(args, "driver", AUTOPILOT)).split(",")]
+    driver_obs = str(getattr(args, "driver_obs", "") or "")
     c = CollectConfig(towns=parse_towns(args.towns), episodes=n, episode_s=float(args.seconds),
                       seed=int(args.seed), preset=args.preset, overrides=list(args.overrides),
                       val_share=float(args.val_share), jpeg_quality=int(args.jpeg_quality),
-                      shard_mb=float(args.shard_mb), noise=noise)
+                      shard_mb=float(args.shard_mb), noise=noise, drivers=drivers,
+                      driver_obs=driver_obs)
+    # agents, their pipeline and its checkpoints are checked here, before any episode
+    c.driver_models = resolve_drivers(c.drivers, c.driver_obs, getattr(args, "models", None),
+                                      c.sim_config())
     meta = collect(root, c, workers=int(args.workers), resume_required=bool(args.resume),
                    progress=not args.quiet, backend=getattr(args, "backend", "process"),
                    address=getattr(args, "address", None))

@@ -90,7 +90,8 @@ FRAME_COLUMNS: list[tuple[str, pa.DataType, str, str]] = [
 ] + [(f"weather_{k}", f32, "deg" if k.startswith("sun_") else ("m" if k == "fog_distance"
                                                                   else "0-100"),
       f"weather parameter {k} (CARLA names)") for k in WEATHER_FIELDS] + [
-    ("noisy", pa.bool_(), "", "executed action differs from the expert's (a perturbation is on)"),
+    ("noisy", pa.bool_(), "", "a perturbation is on (the executed action differs from the "
+                              "expert's; with an agent driver it differs anyway)"),
     ("noise_lat_on", pa.bool_(), "", "lateral (spike) perturbation active on this frame"),
     ("noise_lon_on", pa.bool_(), "", "longitudinal (throttle) perturbation active on this frame"),
     ("noise_steer", f32, "[-1,1]", "steer added by the lateral perturbation (after speed scaling)"),

@@ -196,6 +196,7 @@ def info(root) -> dict:
             by[key]["episodes"] += 1
             by[key]["frames"] += int(e["frames"])
     table = {k: dict(v, hours=v["frames"] * dt / 3600) for k, v in sorted(by.items())}
+    drivers = _drivers(meta.get("collect") or {}, eps)
     share = (lambda m: float(np.mean(m)) if n else 0.0)
     nbytes = sum(int(s["bytes"]) for s in meta["shards"])
     hours = n * dt / 3600
@@ -216,9 +217,24 @@ def info(root) -> dict:
                            "longitudinal": sum(e["noise_longitudinal"] for e in eps)},
         "red_light_frames_share": share(cat["red_light"]),
         "outcomes": dict(Counter(e["outcome"] for e in eps)),
+        "drivers": drivers,
         "bytes": nbytes, "bytes_per_frame": nbytes / n if n else 0.0,
         "bytes_per_hour": nbytes / hours if hours else 0.0, "shards": len(meta["shards"]),
     }
+
+
+def _drivers(collect: dict, eps: list[dict]) -> dict:
+    """{driver: episodes, frames, outcomes} by `bevkit.data.drivers.driver_of`."""
+    from bevkit.data.drivers import AUTOPILOT, driver_of
+    names, towns = collect.get("drivers") or [AUTOPILOT], collect.get("towns") or ["?"]
+    out: dict = {}
+    for e in eps:
+        d = out.setdefault(driver_of(names, towns, e["episode_id"]),
+                           {"episodes": 0, "frames": 0, "outcomes": Counter()})
+        d["episodes"] += 1
+        d["frames"] += int(e["frames"])
+        d["outcomes"][e["outcome"]] += 1
+    return {k: dict(v, outcomes=dict(v["outcomes"])) for k, v in out.items()}
 
 
 def format_info(d: dict) -> str:
@@ -241,6 +257,10 @@ def format_info(d: dict) -> str:
         f"{d['noisy_episodes']['lateral']}, longitudinal {d['noisy_episodes']['longitudinal']}",
         f"red-light frames: {100 * d['red_light_frames_share']:.1f} %",
         "episode outcomes: " + ", ".join(f"{k} {v}" for k, v in d["outcomes"].items()),
+        "drivers: " + "; ".join(
+            f"{k} {v['episodes']} episodes, {v['frames']} frames ("
+            + ", ".join(f"{o} {m}" for o, m in v["outcomes"].items()) + ")"
+            for k, v in d.get("drivers", {}).items()),
         f"size: {d['bytes'] / 1e6:.1f} MB, {d['bytes_per_frame'] / 1e3:.1f} kB/frame, "
         f"{d['bytes_per_hour'] / 1e9:.2f} GB/hour"]
     return "\n".join(lines)

@@ -337,6 +337,12 @@ class RoachEnv(gym.Env):
         ego = self.world.ego
         return colourise(self._layers, self.grid, (ego.LENGTH, ego.WIDTH))[..., ::-1].copy()
 
+    def observe(self) -> dict:
+        """The observation of the world's current state, for a caller that steps `world`
+        itself (`bevkit.data.drivers.AgentDriver`, an agent driving `bevkit collect`). It pushes
+        one frame of layer history: call it once per world step."""
+        return self._observe()
+
     # -- internals -----------------------------------------------------------------------------
     def _observe(self) -> dict:
         snap = self.world.snapshot()
