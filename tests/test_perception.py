@@ -469,7 +469,7 @@ def test_collect_refuses_bad_drivers_before_any_episode(models, tmp_path, capsys
             (["--driver", a, "--driver-obs", "no_road_lane"], "no_road_lane"),
             (["--driver", a, "--driver-obs", "pred_route", "--models",
               f"route={tmp_path / 'missing'}"], "route-generation transformer"),
-            (["--driver", f"autopilot,{a}"], "drives alone"),
+            (["--driver", f"{a},{a}"], "names a driver twice"),
             (["--driver-obs", "pred_route"], "--driver-obs")):
         assert main(base + extra) != 0
         assert msg in capsys.readouterr().err
@@ -477,3 +477,24 @@ def test_collect_refuses_bad_drivers_before_any_episode(models, tmp_path, capsys
     assert main([x if x != "tiny" else "cpu" for x in base] + ["--driver", a]) != 0
     assert "env preset" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_collect_mixes_the_autopilot_and_an_agent(tmp_path):
+    """The DAgger aggregate: episode 0 by the autopilot (the same bytes as an autopilot-only
+    collection), episode 1 by the agent (its executed actions are not the labels)."""
+    from bevkit.data.collect import EpisodeRecorder, episode_spec
+    a = _toy_agent(tmp_path / "a", 3)
+    quiet = {"lateral_share": 0.0, "longitudinal_share": 0.0}
+    mixed = CollectConfig(towns=["Town01"], episodes=2, episode_s=1.0, preset="tiny",
+                          drivers=["autopilot", a], noise=quiet)
+    alone = CollectConfig(towns=["Town01"], episodes=2, episode_s=1.0, preset="tiny",
+                          noise=quiet)
+    assert [episode_spec(mixed, i).driver for i in (0, 1, 2)] == ["autopilot", a, "autopilot"]
+    rec = EpisodeRecorder(mixed)
+    t0, _ = rec.record(episode_spec(mixed, 0))
+    t1, _ = rec.record(episode_spec(mixed, 1))
+    assert t0.equals(EpisodeRecorder(alone).record(episode_spec(alone, 0))[0])
+    for t, same in ((t0, True), (t1, False)):
+        exe = np.array([t.column(k).to_numpy() for k in ("steer", "throttle", "brake")])
+        lab = np.array([t.column(f"expert_{k}").to_numpy() for k in ("steer", "throttle", "brake")])
+        assert np.array_equal(exe, lab) == same

@@ -94,10 +94,10 @@ class CollectConfig:
         if not self.drivers or any(not str(d).strip() for d in self.drivers):
             raise BevkitError("collect: --driver needs at least one name (autopilot or a "
                               "trained agent, e.g. --driver roach-cpu-s0,roach-cpu-s1)")
-        if AUTOPILOT in self.drivers and len(self.drivers) > 1:
-            raise BevkitError("collect: --driver autopilot drives alone; collect the agents' "
-                              "episodes into their own dataset")
-        if self.driver_obs and self.drivers == [AUTOPILOT]:
+        if len(set(self.drivers)) < len(self.drivers):
+            raise BevkitError(f"collect: --driver names a driver twice ({','.join(self.drivers)})"
+                              "; name each once (episodes go round-robin over them)")
+        if self.driver_obs and AUTOPILOT in self.drivers and len(self.drivers) == 1:
             raise BevkitError("collect: --driver-obs is the pipeline an agent driver sees; "
                               "the autopilot reads the simulator (name agents with --driver)")
         if self.episodes < 0:

@@ -61,9 +61,6 @@ class AgentDriver:
         self.agent = load_agent(name)
         obs = obs or self.agent.pipeline
         self.agent.check_obs(obs)
-        if getattr(self.agent, "uses_expert", False):
-            raise BevkitError("--driver autopilot drives alone; name trained agents to mix "
-                              "with it (e.g. --driver roach-cpu-s0)")
         _check_preset(self.agent, cfg)
         self.env = RoachEnv(cfg=cfg, obs=obs, training=True, route_mode=cfg.sim.route_mode,
                             models=models)
