@@ -1,5 +1,6 @@
 """`bevkit collect`: the perturbed autopilot drives, three cameras and the privileged BEV are
-recorded, episodes go into sharded Parquet (SPEC 9, 10).
+recorded, episodes go into sharded Parquet (SPEC 9, 10). With ``--driver`` frozen agents drive
+instead, with their perception in the loop, and the autopilot only labels (`bevkit.data.drivers`).
 
 Reproducibility: episode i of a dataset with seed S is fully determined by (S, i): its town
 (round-robin over the town list), its World seed (`SeedSequence([S, i])`), its split, its noise
