@@ -469,7 +469,7 @@ def test_collect_refuses_bad_drivers_before_any_episode(models, tmp_path, capsys
             (["--driver", a, "--driver-obs", "no_road_lane"], "no_road_lane"),
             (["--driver", a, "--driver-obs", "pred_route", "--models",
               f"route={tmp_path / 'missing'}"], "route-generation transformer"),
-            (["--driver", f"{a},{a}"], "names a driver twice"),
+            (["--driver", f"{a},"], "at least one name"),
             (["--driver-obs", "pred_route"], "--driver-obs")):
         assert main(base + extra) != 0
         assert msg in capsys.readouterr().err
@@ -490,6 +490,9 @@ def test_collect_mixes_the_autopilot_and_an_agent(tmp_path):
     alone = CollectConfig(towns=["Town01"], episodes=2, episode_s=1.0, preset="tiny",
                           noise=quiet)
     assert [episode_spec(mixed, i).driver for i in (0, 1, 2)] == ["autopilot", a, "autopilot"]
+    # a driver named twice takes twice the episodes (the expert's share of the aggregate)
+    weighted = CollectConfig(towns=["Town01"], drivers=["autopilot", "autopilot", a])
+    assert [episode_spec(weighted, i).driver for i in range(6)] == ["autopilot", "autopilot", a] * 2
     rec = EpisodeRecorder(mixed)
     t0, _ = rec.record(episode_spec(mixed, 0))
     t1, _ = rec.record(episode_spec(mixed, 1))

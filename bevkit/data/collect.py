@@ -95,10 +95,7 @@ class CollectConfig:
         if not self.drivers or any(not str(d).strip() for d in self.drivers):
             raise BevkitError("collect: --driver needs at least one name (autopilot or a "
                               "trained agent, e.g. --driver roach-cpu-s0,roach-cpu-s1)")
-        if len(set(self.drivers)) < len(self.drivers):
-            raise BevkitError(f"collect: --driver names a driver twice ({','.join(self.drivers)})"
-                              "; name each once (episodes go round-robin over them)")
-        if self.driver_obs and AUTOPILOT in self.drivers and len(self.drivers) == 1:
+        if self.driver_obs and set(self.drivers) == {AUTOPILOT}:
             raise BevkitError("collect: --driver-obs is the pipeline an agent driver sees; "
                               "the autopilot reads the simulator (name agents with --driver)")
         if self.episodes < 0:
