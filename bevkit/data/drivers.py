@@ -54,14 +54,10 @@ class AgentDriver:
 
     def __init__(self, name: str, obs: str, models: dict, cfg):
         import torch
-        from bevkit.agents import load_agent
         from bevkit.env.roach_env import RoachEnv
         torch.set_num_threads(1)
         self.name = name
-        self.agent = load_agent(name)
-        obs = obs or self.agent.pipeline
-        self.agent.check_obs(obs)
-        _check_preset(self.agent, cfg)
+        self.agent, obs = _load_checked(name, obs, cfg)
         self.env = RoachEnv(cfg=cfg, obs=obs, training=True, route_mode=cfg.sim.route_mode,
                             models=models)
         self._obs = None
@@ -80,34 +76,37 @@ class AgentDriver:
         return action_to_control(action)
 
 
-def _check_preset(agent, cfg) -> None:
+def _load_checked(name: str, obs: str, cfg):
+    """(agent, the pipeline it drives on: ``obs`` or its own), refused when the pipeline does
+    not fit the agent or the agent drives another env preset than ``cfg``'s."""
+    from bevkit.agents import load_agent
+    agent = load_agent(name)
+    pipeline = obs or agent.pipeline
+    agent.check_obs(pipeline)
     if agent.env_preset != cfg.preset:
         raise BevkitError(f"--driver {agent.name}: the agent drives the '{agent.env_preset}' env "
                           f"preset, this collection is '{cfg.preset}'; use --preset "
                           f"{agent.env_preset} or an agent trained on {cfg.preset}")
+    return agent, pipeline
 
 
-def resolve_drivers(drivers: list[str], obs: str, models=None, cfg=None) -> dict:
+def resolve_drivers(drivers: list[str], obs: str, models, cfg) -> dict:
     """Check every named driver before any episode (unknown agent, incompatible pipeline,
     missing or mismatched perception checkpoint: a `BevkitError` naming the fix) and return
     {agent: {kind: portable path}} of the checkpoints each drives with (`CollectConfig
     .driver_models`). The autopilot needs none."""
     out = {}
-    agents = [d for d in drivers if d != AUTOPILOT]
+    agents = dict.fromkeys(d for d in drivers if d != AUTOPILOT)   # a weighted name: once
     if not agents:
         return out
-    from bevkit.agents import load_agent
     from bevkit.env.pipelines import Pipeline
     from bevkit.eval.drive import models_for_agent
     for name in agents:
-        agent = load_agent(name)
-        if cfg is not None:
-            _check_preset(agent, cfg)
-        pipeline = obs or agent.pipeline
-        agent.check_obs(pipeline)
-        paths = models_for_agent(agent, pipeline, models)
-        kinds = Pipeline(pipeline).model_kinds
-        Pipeline(pipeline).check_available({k: paths[k] for k in kinds}, cfg)
+        agent, spec = _load_checked(name, obs, cfg)
+        pipeline = Pipeline(spec)
+        paths = models_for_agent(agent, spec, models)
+        kinds = pipeline.model_kinds
+        pipeline.check_available({k: paths[k] for k in kinds}, cfg)
         out[name] = {k: _checkout_relative(paths[k]) for k in kinds}
     return out
 
