@@ -217,6 +217,8 @@ def cmd_train_supervised(args) -> int:
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "hold_s": args.hold_s, "crop_jitter": _crop_jitter(args.crop_jitter),
                 "out": args.out}        # a resume keeps the cameras the run records
+    elif args.train_command == "route":
+        opts = {"shift_m": args.ego_shift, "shift_p": args.ego_shift_p}
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
@@ -437,6 +439,13 @@ def build_parser() -> argparse.ArgumentParser:
                            help="comma-separated BEV layers (default: the thesis' 4 classes)")
             p.add_argument("--pos-weight", action="append", metavar="CLASS=W",
                            help="override a class's BCE pos_weight, repeatable")
+        if name == "route":
+            p.add_argument("--ego-shift", type=_non_negative(float), metavar="M",
+                           help="augment with the ego moved sideways by up to M metres "
+                                "(whole BEV pixels, same heading; default: off; "
+                                "docs/perception.md)")
+            p.add_argument("--ego-shift-p", type=_non_negative(float), metavar="P",
+                           help="share of the training samples shifted (default 0.5)")
         if name == "redlight":
             p.add_argument("--cameras", metavar="CAM,CAM",
                            help="dataset cameras to read (default: the preset's; cpu "
@@ -495,6 +504,9 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "route":
             p.add_argument("--masks-from", metavar="SIMPLEBEV_RUN",
                            help="feed the route model SimpleBEV road/lane predictions")
+            p.add_argument("--ego-shift", type=_non_negative(float), metavar="M",
+                           help="see every frame from an ego moved M metres sideways (left "
+                                "and right in turn): the states a lane off the route")
         if name == "redlight":
             p.add_argument("--hold-s", type=_holds, metavar="S[,S...]",
                            help="also report the closed-loop decision held S seconds after each "

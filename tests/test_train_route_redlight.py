@@ -215,6 +215,72 @@ def test_mirror_maps_a_waypoint_pixel_onto_the_mirrored_waypoint():
     assert 0 < int(flipped.sum()) < 16
 
 
+@pytest.mark.parametrize("yaw", [0.0, 0.7, math.pi / 2])
+@pytest.mark.parametrize("shift_px", [4, -9])
+def test_ego_shift_is_the_raster_seen_from_the_shifted_ego(yaw, shift_px):
+    """Rendered from an ego moved sideways by whole pixels, the road, route and lane layers
+    equal the shifted layers of the original pose pixel for pixel (outside the uncovered band),
+    and a waypoint's pixel moves with them."""
+    from bevkit.render.bev import LAYER_INDEX, BevRenderer
+    from bevkit.sim.layouts import get_town
+    from bevkit.sim.state import Snapshot
+    from bevkit.train.route import ego_shift
+    town, grid = get_town("Town01"), BevGrid(96, 2.5)
+    renderer = BevRenderer(town, grid)
+    fwd, left = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+    ego = np.array([100.0, 50.0])
+    route = ego + np.arange(30.0)[:, None] * fwd
+
+    def layers(xy):
+        z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
+        snap = Snapshot(t=0.0, ego_xy=xy, ego_yaw=yaw, ego_speed=0.0, ego_size=np.array([4.6, 2.0]),
+                        veh_xy=z2, veh_yaw=np.zeros(0), veh_size=z2, veh_height=np.zeros(0),
+                        veh_colour=z3.astype(np.uint8), veh_kind=np.zeros(0, np.int64),
+                        veh_speed=np.zeros(0), veh_braking=np.zeros(0, bool), ped_xy=z2,
+                        ped_yaw=np.zeros(0), ped_size=z2, ped_height=np.zeros(0),
+                        ped_colour=np.zeros((0, 2, 3), np.uint8),
+                        light_state=np.full(len(town.lights), -1), route_xy=route)
+        lay = renderer.layers(snap)
+        return torch.from_numpy(lay[[LAYER_INDEX[k] for k in ("road", "route", "lane")]]).float()
+
+    d = shift_px / grid.px_per_m
+    here, there = layers(ego), layers(ego + d * left)
+    assert here[0].sum() > 500 and here[1].sum() > 50 and here[2].sum() > 50   # a street
+    wp = torch.tensor([[[12.0, 1.0]] * 5])
+    m, w = ego_shift(here[None], wp, torch.tensor([shift_px]), grid.px_per_m)
+    seen = slice(shift_px, None) if shift_px > 0 else slice(None, shift_px)
+    assert torch.equal(m[0][..., seen], there[..., seen])
+    band = slice(None, shift_px) if shift_px > 0 else slice(shift_px, None)
+    assert m[0][..., band].sum() == 0                                    # uncovered: empty
+    assert w[0, :, 1].tolist() == pytest.approx([1.0 - d] * 5) and w[0, 0, 0] == 12.0
+    u, v = np.round(grid.ego_to_px(wp[0, 0].numpy())).astype(int)
+    u2, v2 = np.round(grid.ego_to_px(w[0, 0].numpy())).astype(int)
+    assert (u2 - u, v2 - v) == (shift_px, 0)
+    m0, w0 = ego_shift(here[None], wp, torch.tensor([0]), grid.px_per_m)   # no shift: unchanged
+    assert torch.equal(m0[0], here) and torch.equal(w0, wp)
+
+
+def test_ego_shift_augmentation_is_reproducible_and_refuses_bad_values():
+    from bevkit.train.route import task_and_config
+    task, cfg = task_and_config("tiny", shift_m=3.0, shift_p=0.5)
+    assert cfg.options["shift_m"] == 3.0 and cfg.options["shift_p"] == 0.5
+    batch = {"frame": torch.arange(32), "masks": torch.rand(32, 3, 48, 48),
+             "targets": torch.randn(32, 5, 2)}
+    task.flip_p = 0.0
+    a = task.augment(batch, np.random.default_rng([0, 5]))
+    b = task.augment(batch, np.random.default_rng([0, 5]))
+    assert torch.equal(a["masks"], b["masks"]) and torch.equal(a["targets"], b["targets"])
+    dy = (a["targets"][:, 0, 1] - batch["targets"][:, 0, 1]).numpy()
+    moved = np.abs(dy) > 1e-6
+    assert 0 < moved.sum() < 32 and np.abs(dy).max() <= 3.0 + 0.5 / 1.25
+    assert np.allclose(dy * 1.25, np.round(dy * 1.25), atol=1e-4)     # whole pixels
+    assert "shift_m" not in task_and_config("tiny")[1].options        # off: options unchanged
+    with pytest.raises(BevkitError, match="needs --ego-shift"):
+        task_and_config("tiny", shift_p=0.3)
+    with pytest.raises(BevkitError, match="probability"):
+        task_and_config("tiny", shift_m=2.0, shift_p=1.5)
+
+
 def test_redlight_shuffle_buffer_mixes_row_groups_reproducibly():
     from bevkit.train.redlight import ShuffleBuffer
 
@@ -275,6 +341,31 @@ def test_route_trains_and_evaluates_through_the_cli(data, route_run, tmp_path, c
     for f in ("route_val.json", "route_val.md", "route_val.png"):
         assert (out / f).exists(), f
     assert "| ground truth |" in (out / "route_val.md").read_text()
+
+
+def test_route_eval_with_the_ego_shifted_a_lane(data, route_run, tmp_path, capsys):
+    capsys.readouterr()
+    _cli("eval", "route", "--ckpt", route_run, "--data", data, "--json", "--threads", 1,
+         "--out", tmp_path, "--examples", 2, "--ego-shift", 3.5)
+    res = json.loads(capsys.readouterr().out)
+    assert res["ego_shift_m"] == 3.2                # 4 whole pixels at the tiny 1.25 px/m
+    assert res["frames"] == 40 and "ego shifted +-3.2 m" in res["inputs"]
+    assert (tmp_path / "route_val_shift3.2m.json").exists()
+    assert not (tmp_path / "route_val.json").exists()
+    _cli("eval", "route", "--ckpt", route_run, "--data", data, "--json", "--threads", 1,
+         "--out", tmp_path, "--examples", 2)
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["ego_shift_m"] == 0.0 and plain["inputs"] == "ground truth"
+    # the same frames with the route moved 3.2 m sideways: all of it still in the 38.4 m view,
+    # and the example panels (masks, route) differ
+    assert res["subsets"]["all"]["gt_pixels"] == plain["subsets"]["all"]["gt_pixels"] > 0
+    import cv2
+    a, b = (cv2.imread(str(tmp_path / f)) for f in ("route_val_shift3.2m.png", "route_val.png"))
+    assert a.shape == b.shape and (a != b).any()
+    rc = main(["eval", "route", "--ckpt", str(route_run), "--data", str(data), "--ego-shift",
+               "3", "--masks-from", str(route_run), "--out", str(tmp_path / "refused")])
+    assert rc == 2 and "--ego-shift" in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
 
 
 def test_redlight_trains_and_evaluates_through_the_cli(data, redlight_run, tmp_path, capsys):

@@ -184,13 +184,20 @@ def load_mask_model(run, meta, device):
 
 def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 8,
              examples: int = 4, out=None, device=None, masks_from=None,
-             progress: bool = True) -> dict:
+             progress: bool = True, ego_shift_m: float = 0.0) -> dict:
+    """Route IoU of run ``ckpt`` on a split of ``data``. ``ego_shift_m`` > 0 evaluates every frame
+    as seen from an ego moved that far sideways (whole BEV pixels; left on even frames, right on
+    odd ones; `bevkit.train.route.ego_shift`), the states a lane off the route that the
+    autopilot's data lacks; with ground-truth masks only."""
     from tqdm import tqdm
     from torch.utils.data import DataLoader, Subset
     from bevkit.data.dataset import BevDataset, read_meta
     from bevkit.train import route as R
     from bevkit.train.supervised import read_record, val_subset
 
+    if ego_shift_m < 0 or (ego_shift_m > 0 and masks_from):
+        raise BevkitError("--ego-shift takes a distance in metres >= 0, with ground-truth masks "
+                          "(not with --masks-from)")
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     folder, _ = read_record(ckpt, "route")
     meta = read_meta(Path(data))
@@ -209,9 +216,15 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
         raise BevkitError(f"{data}: the {split} split is empty")
     idx = val_subset(len(ds), frames)
     junction = junction_frames(ds)
+    shift_px = int(round(ego_shift_m * model.cfg.px_per_m))
 
     @torch.no_grad()
-    def predict(batch):
+    def predict(batch, positions):
+        if shift_px:                # left on even positions, right on odd ones
+            sign = 1 - 2 * (torch.as_tensor(positions) % 2)
+            masks, wp = R.ego_shift(batch["masks"], batch["targets"], sign * shift_px,
+                                    model.cfg.px_per_m)
+            batch = {**batch, "masks": masks, "targets": wp}
         target = batch["masks"][:, 2:3].to(device)
         if seg is None:
             inputs = batch["masks"][:, :2].to(device)
@@ -229,8 +242,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     loader = DataLoader(Subset(ds, idx), batch_size=batch_size)
     for batch in tqdm(loader, desc=f"eval route {folder.name}", unit="batch",
                       disable=not progress):
-        _, _, target, logits = predict(batch)
-        n = target.shape[0]
+        n = batch["masks"].shape[0]
+        _, _, target, logits = predict(batch, list(range(pos, pos + n)))
         j = torch.from_numpy(junction[idx[pos:pos + n]]).to(device)
         stats["all"].update(logits, target)
         if j.any():
@@ -251,8 +264,11 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
                       "best_threshold": c["best_threshold"], "best_iou": c["best_iou"],
                       "frames": r["frames"], "gt_pixels": c["gt_pixels"]}
     inputs = "ground truth" if seg is None else f"SimpleBEV {Path(masks_from).name}"
+    if shift_px:
+        inputs += f", ego shifted +-{shift_px / model.cfg.px_per_m:g} m"
     result = {"ckpt": str(folder), "data": str(data), "split": split, "inputs": inputs,
               "masks_from": None if seg is None else str(masks_from),
+              "ego_shift_m": shift_px / model.cfg.px_per_m,
               "frames": len(idx), "frames_in_split": len(ds),
               "iou": subsets["all"]["iou"], "iou_junction": subsets["junction"]["iou"],
               "iou_non_junction": subsets["non_junction"]["iou"], "subsets": subsets,
@@ -267,7 +283,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
 
     out = Path(out) if out else folder
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"route_{split}" + ("" if seg is None else "_predmasks")
+    stem = (f"route_{split}" + ("" if seg is None else "_predmasks")
+            + (f"_shift{shift_px / model.cfg.px_per_m:g}m" if shift_px else ""))
     if examples > 0:
         show = [int(k) for k in val_subset(len(idx), examples)]
         finite = np.flatnonzero(np.isfinite(frame_iou))
@@ -282,7 +299,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
         rows = []
         picks = show + worst
         batch = torch.utils.data.default_collate([ds[idx[k]] for k in picks])
-        inputs, wp, target, logits = predict(batch)
+        inputs, wp, target, logits = predict(batch, picks)
         prob = torch.sigmoid(logits)
         for b, k in enumerate(picks):
             tag = "worst" if k in worst else "frame"
@@ -300,7 +317,8 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
 def evaluate_command(args) -> dict:
     torch.set_num_threads(max(1, args.threads))
     return evaluate(args.ckpt, args.data, args.split, args.frames, args.batch_size,
-                    args.examples, args.out, args.device, getattr(args, "masks_from", None))
+                    args.examples, args.out, args.device, getattr(args, "masks_from", None),
+                    ego_shift_m=getattr(args, "ego_shift", None) or 0.0)
 
 
 __all__ = ["evaluate", "evaluate_command", "table", "junction_frames", "near_junction",

@@ -20,6 +20,17 @@ column S-1-c) and the waypoints' y negated -- drawn from the rng the loop passes
 function of (seed, step)). The mirrored scene drives on the other side of the road; the lane
 choice then has to come from the waypoints rather than from a keep-right prior.
 
+Ego shift (``--ego-shift M``, off by default): with probability ``shift_p`` (default 0.5) a
+sample is seen from an ego moved sideways by a whole number of BEV pixels, up to M metres, with
+the same heading (`ego_shift`). Every layer moves the other way across the raster, the columns
+it uncovers are empty (not seen), and the waypoints' y drops by the same distance. For the
+ground-truth layers this is exactly the frame the raster would show from there, apart from the
+uncovered band. Why: the autopilot keeps the ego on its route, so the collected frames almost
+never show an ego a lane away from it, and a model trained on them learnt to draw the route
+through the ego's own lane whatever the waypoints say (Town06 in `reports/cpu/route/dagger.md`:
+the agent, one lane off, followed that channel for 90 s). Shifted samples are the states a lane
+away, with the route label where it truly is.
+
 Shuffle buffer (`bevkit.train.redlight.ShuffleBuffer`, ``shuffle_buffer`` frames: cpu 4096):
 the loop's row-group sampler serves each batch from a few seconds of one episode, and on the
 first cpu run (Adam at a constant 1e-3) validation IoU peaked at 0.80 after 1000 steps and
@@ -37,6 +48,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
+import numpy as np
 import torch
 
 from bevkit import BevkitError
@@ -81,6 +93,25 @@ def mirror(masks: torch.Tensor, waypoints: torch.Tensor, flip: torch.Tensor):
     return masks, waypoints
 
 
+def ego_shift(masks: torch.Tensor, waypoints: torch.Tensor, shift_px: torch.Tensor,
+              px_per_m: float):
+    """The samples seen from an ego moved sideways by ``shift_px`` (B,) whole BEV pixels (left
+    positive), same heading. A point's ego-frame y drops by the shift, and its column
+    (u = u0 - y * px_per_m, `bevkit.geometry.BevGrid`) grows by it: every mask moves right by
+    ``shift_px`` columns, the uncovered columns are zero, and the waypoints' y drops by
+    ``shift_px / px_per_m``. Returns new tensors."""
+    masks, waypoints = masks.clone(), waypoints.clone()
+    for i in torch.nonzero(shift_px).flatten().tolist():
+        s, m = int(shift_px[i]), masks[i].clone()
+        masks[i] = 0
+        if s > 0:
+            masks[i, ..., s:] = m[..., :-s]
+        else:
+            masks[i, ..., :s] = m[..., -s:]
+        waypoints[i, :, 1] -= s / px_per_m
+    return masks, waypoints
+
+
 class RouteTask(Task):
     name = "route"
     metric = "iou"
@@ -90,6 +121,11 @@ class RouteTask(Task):
         self.cfg = rt.preset_config(preset, **dict(options.get("model") or {}))
         self.flip_p = float(options.get("flip_p", 0.5))
         self.pos_weight = options.get("pos_weight")
+        self.shift_m = float(options.get("shift_m", 0.0) or 0.0)
+        self.shift_p = float(options.get("shift_p", 0.5))
+        if self.shift_m < 0 or not 0.0 <= self.shift_p <= 1.0:
+            raise BevkitError(f"--ego-shift {self.shift_m:g} with probability {self.shift_p:g}: "
+                              "give a distance in metres >= 0 and a probability in [0, 1]")
         from bevkit.train.redlight import ShuffleBuffer
         self.buffer = ShuffleBuffer(int(options.get("shuffle_buffer", 0) or 0))
 
@@ -117,6 +153,11 @@ class RouteTask(Task):
             batch = {**batch, "masks": batch["masks"].float()}
         flip = torch.from_numpy(rng.random(len(batch["frame"])) < self.flip_p)
         masks, wp = mirror(batch["masks"], batch["targets"], flip)
+        if self.shift_m > 0:     # drawn only when on, so runs without it keep their stream
+            n, k = len(flip), self.cfg.px_per_m
+            on = rng.random(n) < self.shift_p
+            px = np.rint(rng.uniform(-self.shift_m, self.shift_m, n) * k) * on
+            masks, wp = ego_shift(masks, wp, torch.from_numpy(px.astype(np.int64)), k)
         return {**batch, "masks": masks, "targets": wp}
 
     def forward(self, model, batch):
@@ -179,17 +220,23 @@ def load(run, meta: dict | None = None, input_shape=None, device="cpu"):
 SHUFFLE_BUFFER = {"paper": 16384, "cpu": 4096, "tiny": 16}
 
 
-def task_and_config(preset: str, flip_p=None, model=None, shuffle_buffer=None, **changes):
-    """(RouteTask, TrainConfig) of a preset; ``changes`` with value None are ignored."""
+def task_and_config(preset: str, flip_p=None, model=None, shuffle_buffer=None, shift_m=None,
+                    shift_p=None, **changes):
+    """(RouteTask, TrainConfig) of a preset; ``changes`` with value None are ignored. The ego
+    shift is recorded only when on, so runs without it keep their recorded options."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     opts = {"flip_p": 0.5 if flip_p is None else float(flip_p), "model": dict(model or {}),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer)}
+    if shift_m:
+        opts.update(shift_m=float(shift_m), shift_p=0.5 if shift_p is None else float(shift_p))
+    elif shift_p is not None:
+        raise BevkitError("--ego-shift-p needs --ego-shift METRES (the largest sideways move)")
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RouteTask(preset, opts), cfg
 
 
-__all__ = ["RouteTask", "PRESETS", "SHUFFLE_BUFFER", "MASK_CLASSES", "INPUT_CLASSES", "mirror", "expected_spec",
-           "load", "task_and_config", "check_area"]
+__all__ = ["RouteTask", "PRESETS", "SHUFFLE_BUFFER", "MASK_CLASSES", "INPUT_CLASSES", "mirror",
+           "ego_shift", "expected_spec", "load", "task_and_config", "check_area"]
