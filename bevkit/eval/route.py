@@ -148,8 +148,9 @@ def example_figure(rows, px_per_m: float) -> np.ndarray:
 def table(result: dict) -> str:
     f = (lambda v: "n/a" if v is None else f"{v:.3f}")
     s = result["subsets"]
-    lines = [f"Route transformer, {result['split']} split, route IoU at 0.5 summed over the "
-             "frames (junction frame: a junction area overlaps the BEV ahead of the ego)",
+    lines = [f"Route transformer `{result['ckpt']}`, `{result['data']}` {result['split']} split, "
+             "route IoU at 0.5 summed over the frames (junction frame: a junction area overlaps "
+             "the BEV ahead of the ego)",
              "",
              "| input masks | IoU all | IoU junction | IoU non-junction | frames | junction "
              "frames | non-junction frames |",
