@@ -222,8 +222,8 @@ def test_ego_shift_is_the_raster_seen_from_the_shifted_ego(yaw, shift_px):
     equal the shifted layers of the original pose pixel for pixel (outside the uncovered band),
     and a waypoint's pixel moves with them."""
     from bevkit.render.bev import LAYER_INDEX, BevRenderer
+    from bevkit.render.demo import empty_snapshot
     from bevkit.sim.layouts import get_town
-    from bevkit.sim.state import Snapshot
     from bevkit.train.route import ego_shift
     town, grid = get_town("Town01"), BevGrid(96, 2.5)
     renderer = BevRenderer(town, grid)
@@ -232,14 +232,8 @@ def test_ego_shift_is_the_raster_seen_from_the_shifted_ego(yaw, shift_px):
     route = ego + np.arange(30.0)[:, None] * fwd
 
     def layers(xy):
-        z2, z3 = np.zeros((0, 2)), np.zeros((0, 3))
-        snap = Snapshot(t=0.0, ego_xy=xy, ego_yaw=yaw, ego_speed=0.0, ego_size=np.array([4.6, 2.0]),
-                        veh_xy=z2, veh_yaw=np.zeros(0), veh_size=z2, veh_height=np.zeros(0),
-                        veh_colour=z3.astype(np.uint8), veh_kind=np.zeros(0, np.int64),
-                        veh_speed=np.zeros(0), veh_braking=np.zeros(0, bool), ped_xy=z2,
-                        ped_yaw=np.zeros(0), ped_size=z2, ped_height=np.zeros(0),
-                        ped_colour=np.zeros((0, 2, 3), np.uint8),
-                        light_state=np.full(len(town.lights), -1), route_xy=route)
+        snap = empty_snapshot(xy, yaw, n_lights=len(town.lights))
+        snap.route_xy = route
         lay = renderer.layers(snap)
         return torch.from_numpy(lay[[LAYER_INDEX[k] for k in ("road", "route", "lane")]]).float()
 

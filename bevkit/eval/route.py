@@ -218,6 +218,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     idx = val_subset(len(ds), frames)
     junction = junction_frames(ds)
     shift_px = int(round(ego_shift_m * model.cfg.px_per_m))
+    shift_m = shift_px / model.cfg.px_per_m        # the distance actually applied
 
     @torch.no_grad()
     def predict(batch, positions):
@@ -266,10 +267,10 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
                       "frames": r["frames"], "gt_pixels": c["gt_pixels"]}
     inputs = "ground truth" if seg is None else f"SimpleBEV {Path(masks_from).name}"
     if shift_px:
-        inputs += f", ego shifted +-{shift_px / model.cfg.px_per_m:g} m"
+        inputs += f", ego shifted +-{shift_m:g} m"
     result = {"ckpt": str(folder), "data": str(data), "split": split, "inputs": inputs,
               "masks_from": None if seg is None else str(masks_from),
-              "ego_shift_m": shift_px / model.cfg.px_per_m,
+              "ego_shift_m": shift_m,
               "frames": len(idx), "frames_in_split": len(ds),
               "iou": subsets["all"]["iou"], "iou_junction": subsets["junction"]["iou"],
               "iou_non_junction": subsets["non_junction"]["iou"], "subsets": subsets,
@@ -285,7 +286,7 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
     out = Path(out) if out else folder
     out.mkdir(parents=True, exist_ok=True)
     stem = (f"route_{split}" + ("" if seg is None else "_predmasks")
-            + (f"_shift{shift_px / model.cfg.px_per_m:g}m" if shift_px else ""))
+            + (f"_shift{shift_m:g}m" if shift_px else ""))
     if examples > 0:
         show = [int(k) for k in val_subset(len(idx), examples)]
         finite = np.flatnonzero(np.isfinite(frame_iou))

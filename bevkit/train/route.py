@@ -100,16 +100,16 @@ def ego_shift(masks: torch.Tensor, waypoints: torch.Tensor, shift_px: torch.Tens
     (u = u0 - y * px_per_m, `bevkit.geometry.BevGrid`) grows by it: every mask moves right by
     ``shift_px`` columns, the uncovered columns are zero, and the waypoints' y drops by
     ``shift_px / px_per_m``. Returns new tensors."""
-    masks, waypoints = masks.clone(), waypoints.clone()
+    out, wp = masks.clone(), waypoints.clone()
     for i in torch.nonzero(shift_px).flatten().tolist():
-        s, m = int(shift_px[i]), masks[i].clone()
-        masks[i] = 0
+        s = int(shift_px[i])
+        out[i] = 0
         if s > 0:
-            masks[i, ..., s:] = m[..., :-s]
+            out[i, ..., s:] = masks[i, ..., :-s]
         else:
-            masks[i, ..., :s] = m[..., -s:]
-        waypoints[i, :, 1] -= s / px_per_m
-    return masks, waypoints
+            out[i, ..., :s] = masks[i, ..., -s:]
+        wp[i, :, 1] -= s / px_per_m
+    return out, wp
 
 
 class RouteTask(Task):
