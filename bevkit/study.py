@@ -52,6 +52,14 @@ FINE_TUNED = {"pred_tl_binary_finetuned": ("pred_tl_binary", "gt_tl_binary")}
 # (`--steps-like`): the classifier in the loop makes each step about 4x as slow, and the thesis
 # compares the two light channels at equal training, not equal minutes
 STEP_MATCHED = {"pred_tl_binary": "gt_tl_binary"}
+# the thesis trained one predicted-route agent (SPEC 14); every other experiment has an agent
+# per study seed
+ONE_AGENT = ("pred_route",)
+
+
+def experiment_seeds(exp: str, seeds) -> tuple:
+    """The seeds the study trains (or drives) experiment ``exp`` with."""
+    return tuple(seeds)[:1] if exp in ONE_AGENT else tuple(seeds)
 
 
 @dataclass
@@ -168,8 +176,7 @@ def plan(c: StudyConfig) -> list[Step]:
         steps.append(drive("pred_road_lane", agent, "pred_road_lane", name, frozen_models))
         steps.append(drive("pred_route_frozen", agent, "pred_route", name, frozen_models))
     for exp in c.experiments:
-        seeds = c.seeds[:1] if exp == "pred_route" else c.seeds
-        for s in seeds:
+        for s in experiment_seeds(exp, c.seeds):
             name = run_name(exp, s)
             obs, base = FINE_TUNED.get(exp, (exp, None))
             init = shipped(run_name(base, s)) if base else None

@@ -280,3 +280,23 @@ def test_a_table_names_the_perception_checkpoints_its_rows_drove_with():
                          "simplebev `checkpoints/sb` (step 1200, git aaa): roach-cpu-s0; "
                          "simplebev `checkpoints/sb` (step 2700, git bbb): roach-cpu-s1.\n")
     assert "Perception checkpoints" not in drive_table("4.4", {"pred_road_lane": rows})
+
+
+def test_a_table_names_the_study_seeds_that_have_no_result_yet():
+    """Each row is checked against the study's seeds; the predicted route needs one agent (the
+    thesis trained one), so its seed 0 alone completes it."""
+    from bevkit.report.study import drive_table, seeds_not_run
+    drive = {"privileged": [_drive(f"roach-cpu-s{s}", 0.8, 1.0, 0.8) for s in (0, 1, 2)],
+             "pred_route": [_drive("pred-route-shift-cpu-s0", 0.7, 1.0, 0.7)],
+             "pred_route_frozen": [_drive("roach-cpu-s0", 0.7, 1.0, 0.7),
+                                   _drive("roach-cpu-s2", 0.7, 1.0, 0.7)]}
+    assert seeds_not_run("4.5", drive, (0, 1, 2)) == (
+        "Seeds not run yet (the study's seeds are 0, 1, 2; one agent for the predicted route, "
+        "as in the thesis): privileged agents with the predicted route (no fine-tuning; not in "
+        "the thesis): 1.")
+    assert seeds_not_run("4.3", drive, (0, 1, 2)).endswith(
+        "predicted roads and lanes (no fine-tuning): 0, 1, 2.")
+    drive["pred_road_lane"] = drive["privileged"]
+    assert seeds_not_run("4.3", drive, (0, 1, 2)).endswith("as in the thesis): none.")
+    assert "Seeds not run yet" in drive_table("4.3", drive, (0, 1, 2))
+    assert "Seeds not run yet" not in drive_table("4.3", drive)

@@ -163,7 +163,23 @@ def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> fl
     return mean_ds(rows)
 
 
-def drive_table(table: str, drive: dict) -> str:
+def seeds_not_run(table: str, drive: dict, seeds) -> str:
+    """The line under a closed-loop table naming, per row, the study seeds (``seeds``; one for
+    the predicted route, `bevkit.study.experiment_seeds`) with no result yet."""
+    from bevkit.study import experiment_seeds
+    gaps = []
+    for exp, (label, _, tables) in EXPERIMENTS.items():
+        if table in tables:
+            have = {agent_seed(r) for r in drive.get(exp, [])}
+            missing = [s for s in experiment_seeds(exp, seeds) if s not in have]
+            if missing:
+                gaps.append(f"{label}: {', '.join(map(str, missing))}")
+    study = ", ".join(map(str, seeds))
+    return (f"Seeds not run yet (the study's seeds are {study}; one agent for the predicted "
+            "route, as in the thesis): " + ("; ".join(gaps) if gaps else "none") + ".")
+
+
+def drive_table(table: str, drive: dict, seeds=None) -> str:
     lines = [f"### {TABLE_TITLES[table]}", "",
              "| agents | thesis DS | thesis RC | thesis IS | DS | RC | IS | privileged DS, same "
              "seeds | agents (seeds, episodes) |",
@@ -179,6 +195,8 @@ def drive_table(table: str, drive: dict) -> str:
                           if "episodes" in r else r.get("agent", "?") for r in rows) or "-"
         lines.append(f"| {label} | {_thesis(th[0])} | {_thesis(th[1])} | {_thesis(th[2])} | "
                      + " | ".join(cells) + f" | {same} | {names} |")
+    if seeds:
+        lines += ["", seeds_not_run(table, drive, seeds)]
     used = models_used(drive, [e for e, (_, _, tables) in EXPERIMENTS.items() if table in tables])
     if used:
         lines += ["", "Perception checkpoints in the loop (from the drive results): "
@@ -519,8 +537,10 @@ def write_report(root: Path, preset: str = "cpu") -> str:
     parts += ["", "## Closed loop", "",
               "Suite scores are means over the suite's episodes per agent, then mean +- sample "
               "std over agents (seeds).", ""]
+    from bevkit.study import PRESETS as STUDY_PRESETS
+    study_seeds = STUDY_PRESETS[preset].seeds if preset in STUDY_PRESETS else None
     for t in TABLE_TITLES:
-        parts.append(drive_table(t, drive))
+        parts.append(drive_table(t, drive, study_seeds))
     for extra in (paired_table(drive), reference_table(drive)):
         if extra:
             parts.append(extra)
