@@ -13,8 +13,9 @@ time (``*_ms``) and of the process CPU time (``*_cpu_ms``; with one thread, the 
 computed, which other jobs sharing the cores barely change: the speedup is taken from it).
 
 ``default`` says which layout the model class builds with: the red-light classifier is built
-channels-last (bevkit.models.redlight), because this benchmark measured it 1.7x faster on one
-CPU thread; SimpleBEV and the route model gained about 5 % and stay in the default layout.
+channels-last (bevkit.models.redlight), because this benchmark measured 1.2x less CPU time a
+frame on one thread; SimpleBEV and the route model gained about 1.1x and stay in the default
+layout.
 """
 
 from __future__ import annotations

@@ -262,7 +262,7 @@ class RedLightClassifier(nn.Module):
                              persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
                              persistent=False)
-        # Channels-last conv weights: 1.7x faster inference of the cpu ResNet-18 on one CPU
+        # Channels-last conv weights: 1.2x less CPU time per frame for the cpu ResNet-18 on one
         # thread, same logits (tools/bench_channels_last.py); `.to(device)` keeps the layout.
         self.to(memory_format=torch.channels_last)
 

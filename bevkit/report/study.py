@@ -34,6 +34,8 @@ import re
 from pathlib import Path
 
 from bevkit import BevkitError
+from bevkit.study import PRESETS as STUDY_PRESETS
+from bevkit.study import experiment_seeds
 
 # SPEC 14: the thesis' reference numbers
 THESIS_41 = {"pedestrian": 0.013, "vehicle": 0.403, "lane": 0.132, "road": 0.788}
@@ -166,7 +168,6 @@ def privileged_same_seeds(drive: dict, exp: str, base: str = "privileged") -> fl
 def seeds_not_run(table: str, drive: dict, seeds) -> str:
     """The line under a closed-loop table naming, per row, the study seeds (``seeds``; one for
     the predicted route, `bevkit.study.experiment_seeds`) with no result yet."""
-    from bevkit.study import experiment_seeds
     gaps = []
     for exp, (label, _, tables) in EXPERIMENTS.items():
         if table in tables:
@@ -537,7 +538,6 @@ def write_report(root: Path, preset: str = "cpu") -> str:
     parts += ["", "## Closed loop", "",
               "Suite scores are means over the suite's episodes per agent, then mean +- sample "
               "std over agents (seeds).", ""]
-    from bevkit.study import PRESETS as STUDY_PRESETS
     study_seeds = STUDY_PRESETS[preset].seeds if preset in STUDY_PRESETS else None
     for t in TABLE_TITLES:
         parts.append(drive_table(t, drive, study_seeds))
