@@ -169,6 +169,12 @@ def test_resume_continues_and_refuses_another_setup(tmp_path):
         train(get_ppo_config("tiny", total_steps=512, lr=1e-3), seed=1, out=out,
               env_fn=ToyTask, progress=False)
     assert (out / "last.pt").read_bytes() == before
+    # threads change how the same run executes, not what it learns: a resume may change them
+    threads = torch.get_num_threads()
+    s = train(get_ppo_config("tiny", total_steps=384, torch_threads=2), seed=1, out=out,
+              env_fn=ToyTask, progress=False)
+    torch.set_num_threads(threads)
+    assert s["global_step"] == 384 and s["updates"] == 3
 
 
 def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():

@@ -402,15 +402,17 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
 # ---------------------------------------------------------------------------------------------
 # the training loop
 
-BUDGET_FIELDS = ("total_steps", "max_minutes")     # may change when a run is resumed
+# May change when a run is resumed: the budget, and how the same computation is executed
+# (threads, sync or async envs), so a run started on one core can go on with two.
+RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector")
 
 
 def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
-    """'name saved -> now' for every hyper-parameter (except the budget) that differs; a run
+    """'name saved -> now' for every hyper-parameter (except RESUMABLE_FIELDS) that differs; a run
     saved before the hyper-parameters were kept in last.pt is not checked."""
     now = _jsonable(ppo)
     return [f"{k} {saved[k]} -> {now[k]}" for k in sorted(saved or {})
-            if k in now and k not in BUDGET_FIELDS and saved[k] != now[k]]
+            if k in now and k not in RESUMABLE_FIELDS and saved[k] != now[k]]
 
 
 def _models_text(models: dict) -> str:
@@ -519,8 +521,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         if changed:
             raise BevkitError(
                 f"{out} was trained with other hyper-parameters ({', '.join(changed)}); resume "
-                f"it with the same --hp settings (only the budget, --steps and --minutes, may "
-                f"change) or choose another --out")
+                f"it with the same --hp settings (only --steps, --minutes, torch_threads and "
+                f"vector may change) or choose another --out")
         policy.load_state_dict(saved["policy"])
         opt.load_state_dict(saved["optimizer"])
         state.update(saved["state"])
