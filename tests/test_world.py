@@ -133,6 +133,27 @@ def test_bad_inputs():
     assert parse_towns("Town02-Town04") == ["Town02", "Town03", "Town04"]
 
 
+def test_before_light_start_meets_a_random_light_at_a_random_phase():
+    town = get_town("Town03")
+    zones, phases, stops = set(), set(), 0
+    for seed in range(10):
+        w = World("Town03", tiny(start="before_light", vehicles=0, pedestrians=0), seed=seed)
+        z = np.flatnonzero(town.stop_zone_lane == w.ego.lane_id)
+        assert z.size, "the ego starts on a signalised approach lane"
+        _, s, _, _ = town.lanes.localise(w.ego.position, w.ego.heading)
+        assert 25.0 - 1e-6 <= town.stop_zone_s[z[0], 1] - s <= 60.0 + 1e-6
+        assert w.route.lanes[0] == w.ego.lane_id
+        zones.add(int(z[0]))
+        phases.add(int(w.light_state[town.stop_zone_light[z[0]]]))
+        f = RouteFollower()
+        labels = [w.step(f(w)) is not None and w.affected_by_red() for _ in range(200)]
+        stops += any(labels)
+    assert len(zones) >= 8 and {GREEN, RED} <= phases
+    assert stops >= 3     # 20 s from the start, many of the approaches end at a red light
+    with pytest.raises(BevkitError, match="sim.start"):
+        World("Town03", tiny(start="nowhere"))
+
+
 def _drive_until(world, control_fn, steps):
     events = []
     for _ in range(steps):

@@ -28,6 +28,9 @@ ROUTE_AHEAD_M = 80
 ENDLESS_START_M = 1000.0
 ENDLESS_EXTEND_BELOW_M = 100.0   # keeps the 80 m route channel full (SPEC 6 says 10 points)
 N_TARGETS = 5
+STARTS = ("anywhere", "before_light")
+BEFORE_LIGHT_M = (25.0, 60.0)   # start this far before the stop line (capped by the lane)
+LIGHT_CLOCK_S = 3600.0          # before_light: the light clock starts at a random time in this
 
 
 def resolve_density(town, cfg: Config, rng, training: bool) -> tuple[int, int]:
@@ -61,6 +64,9 @@ class World:
         self.route_mode = route_mode or self.cfg.sim.route_mode
         if self.route_mode not in ("endless", "route"):
             raise BevkitError(f"unknown route mode '{self.route_mode}'; use endless or route")
+        if self.cfg.sim.start not in STARTS:
+            raise BevkitError(f"unknown sim.start '{self.cfg.sim.start}'; use one of "
+                              f"{', '.join(STARTS)}")
         self.lights = LightCycles(self.town)
         self.weather_name = None if weather in (None, "random") else weather
         if self.weather_name:
@@ -75,10 +81,7 @@ class World:
         self.t = 0.0
         self.dt = cfg.sim.dt
         nv, npd = resolve_density(town, cfg, self.rng, self.training)
-        # ego start: a random road lane, away from its ends
-        roads = np.flatnonzero((town.road_of_lane >= 0) & (town.lanes.length > 30))
-        lane = int(self.rng.choice(roads))
-        s = float(self.rng.uniform(5.0, town.lanes.length[lane] - 20.0))
+        lane, s = self._start_on_lane()
         p, h = town.lanes.position(np.array([lane]), np.array([s]))
         road = HighwayRoad(network=town.network, vehicles=[], np_random=None)
         self.ego = EgoVehicle(road, p[0].copy(), float(h[0]), 0.0, self._localise)
@@ -99,7 +102,7 @@ class World:
         self.peds = Pedestrians(town, npd, self.rng, cfg.sim.jaywalk_share)
         self.sensors = Sensors(town.geo, cfg.sim.gnss_sigma_m, self.rng)
         self.monitor = InfractionMonitor(town, cfg.sim.blocked_time_s, self.dt)
-        self.light_state = self.lights.state(self.t)
+        self.light_state = self.lights.state(self.t + self.light_clock_s)
         # weather has its own random stream, so traffic does not depend on it
         self.weather_rng = np.random.default_rng([seed, 7])
         self.weather = (preset(self.weather_name) if self.weather_name
@@ -108,6 +111,21 @@ class World:
         self._red_cache = None
         self.reading = self.sensors.read(self.ego.position, self.ego.heading, 0.0, self.dt)
         return self
+
+    def _start_on_lane(self) -> tuple[int, float]:
+        """The ego's start (lane, arc length) for sim.start; sets the light clock's offset."""
+        town, rng = self.town, self.rng
+        self.light_clock_s = 0.0
+        if self.cfg.sim.start == "before_light" and len(town.stop_zone_lane):
+            z = int(rng.integers(len(town.stop_zone_lane)))
+            lane, line_s = int(town.stop_zone_lane[z]), float(town.stop_zone_s[z, 1])
+            back = float(rng.uniform(BEFORE_LIGHT_M[0], min(BEFORE_LIGHT_M[1], line_s - 5.0)))
+            self.light_clock_s = float(rng.uniform(0.0, LIGHT_CLOCK_S))
+            return lane, max(1.0, line_s - back)
+        # anywhere: a random road lane, away from its ends (a town without lights as well)
+        roads = np.flatnonzero((town.road_of_lane >= 0) & (town.lanes.length > 30))
+        lane = int(rng.choice(roads))
+        return lane, float(rng.uniform(5.0, town.lanes.length[lane] - 20.0))
 
     def _localise(self, xy, heading):
         lane, _, _, _ = self.town.lanes.localise(xy, heading)
@@ -118,7 +136,7 @@ class World:
         prev = self.ego.position.copy()
         self.ego.apply(control, self.dt, self.cfg.sim.substeps)
         self.t = round(self.t + self.dt, 6)
-        self.light_state = self.lights.state(self.t)
+        self.light_state = self.lights.state(self.t + self.light_clock_s)
         self.weather = self.weather.drift(self.weather_rng, self.dt)
         self.peds.step(self.dt, self.light_state,
                        np.vstack([self.traffic.xy.reshape(-1, 2), self.ego.position[None]]))
