@@ -52,7 +52,7 @@ class SimConfig:
     target_speed_mps: float = 6.0
     # where an episode starts: "anywhere" (a random road lane) or "before_light" (25-60 m before
     # a random signalised stop line, with the light clock at a random phase; a collection of
-    # short episodes then meets every light about equally often, docs/collect.md)
+    # short episodes then meets every stop zone about equally often, docs/collect.md)
     start: str = "anywhere"
 
 

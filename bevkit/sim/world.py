@@ -30,7 +30,7 @@ ENDLESS_EXTEND_BELOW_M = 100.0   # keeps the 80 m route channel full (SPEC 6 say
 N_TARGETS = 5
 STARTS = ("anywhere", "before_light")
 BEFORE_LIGHT_M = (25.0, 60.0)   # start this far before the stop line (capped by the lane)
-LIGHT_CLOCK_S = 3600.0          # before_light: the light clock starts at a random time in this
+LIGHT_CLOCK_S = 3600.0          # before_light: the light clock starts at a random time below
 
 
 def resolve_density(town, cfg: Config, rng, training: bool) -> tuple[int, int]:
