@@ -1,7 +1,9 @@
 """The ROACH policy and the PPO trainer (issue 7)."""
 
+import fcntl
 import json
 import math
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -175,6 +177,27 @@ def test_resume_continues_and_refuses_another_setup(tmp_path):
               env_fn=ToyTask, progress=False)
     torch.set_num_threads(threads)
     assert s["global_step"] == 384 and s["updates"] == 3
+
+
+def test_a_second_trainer_on_a_run_folder_in_use_is_refused(tmp_path):
+    from bevkit.train.runlock import claim, release
+    out = tmp_path / "run"
+    train(get_ppo_config("tiny", total_steps=128), seed=1, out=out, env_fn=ToyTask,
+          progress=False)
+    before = (out / "last.pt").read_bytes()
+    # another process training this folder: a second descriptor's flock conflicts like one
+    fd = os.open(out, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with pytest.raises(BevkitError, match="being trained by another process"):
+        train(get_ppo_config("tiny", total_steps=256), seed=1, out=out, env_fn=ToyTask,
+              progress=False)
+    os.close(fd)
+    claim(out)
+    release(out)            # claim and release in this process leave the folder free
+    assert (out / "last.pt").read_bytes() == before
+    s = train(get_ppo_config("tiny", total_steps=256), seed=1, out=out, env_fn=ToyTask,
+              progress=False)   # the lock went with its holder
+    assert s["global_step"] == 256
 
 
 def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():

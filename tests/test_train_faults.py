@@ -156,3 +156,22 @@ def test_route_resume_is_exact_without_its_shuffle_buffer(data, tmp_path):
     run(tmp_path / "part")
     a, b = _weights(tmp_path / "whole")["model"], _weights(tmp_path / "part")["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_second_trainer_on_a_run_folder_in_use_is_refused_and_nothing_changes(data, whole,
+                                                                                 tmp_path,
+                                                                                 capsys):
+    import fcntl
+    out = _copy(whole, tmp_path / "run")
+    before = _snapshot(out)
+    fd = os.open(out, os.O_RDONLY)          # another process is training this folder
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        argv = _train_cmd(data, out)[3:]
+        argv[argv.index("--steps") + 1] = str(STEPS + 10)
+        capsys.readouterr()
+        assert main(argv) == 2
+        assert "is being trained by another process" in capsys.readouterr().err
+        assert _snapshot(out) == before
+    finally:
+        os.close(fd)

@@ -71,6 +71,7 @@ from torch.distributions import Beta, kl_divergence
 
 from bevkit import BevkitError
 from bevkit.models.roach_policy import RoachPolicy, log_prob_x
+from bevkit.train.runlock import claim, one_trainer_per_run
 
 # exploration priors (alpha, beta) on the Beta of x = (a + 1) / 2
 PRIOR_GO = (2.5, 1.0)
@@ -452,6 +453,7 @@ def init_policy(policy, agent, init: str) -> dict:
             "elapsed_s": training.get("elapsed_s")}
 
 
+@one_trainer_per_run
 def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Path = "runs/ppo",
           env_preset: str | None = None, env_fn=None, progress: bool = True,
           name: str | None = None, init: str | None = None) -> dict:
@@ -481,6 +483,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     # a missing or mismatched one is refused here, before anything is written
     models = {} if env_fn is not None else models_in_use(Pipeline(obs), cfg)
     out.mkdir(parents=True, exist_ok=True)
+    claim(out)      # one trainer per run folder (bevkit.train.runlock)
     torch.set_num_threads(max(1, ppo.torch_threads))
     torch.manual_seed(seed)
     np.random.seed(seed)

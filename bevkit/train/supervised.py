@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from bevkit import BevkitError, __version__
+from bevkit.train.runlock import claim, one_trainer_per_run
 
 RUN_FILES = ("train.json", "best.pt", "best.json", "last.pt", "curve.csv", "curve.png")
 
@@ -365,6 +366,7 @@ def augment_rng(seed: int, step: int) -> np.random.Generator:
 # -------------------------------------------------------------------------------------------------
 # the loop
 # -------------------------------------------------------------------------------------------------
+@one_trainer_per_run
 def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
           progress: bool = True, device: str | None = None, stop_after: int | None = None) -> dict:
     """Train (or resume) ``task`` on the dataset ``data`` into the run folder ``out``.
@@ -417,6 +419,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     state = {"step": 0, "epoch": 0, "epoch_pos": 0, "elapsed_s": 0.0, "best": -math.inf,
              "best_step": -1, "curve": [], "vals": [], "resumes": 0}
     out.mkdir(parents=True, exist_ok=True)
+    claim(out)      # one trainer per run folder (bevkit.train.runlock)
     last = out / "last.pt"
     if last.exists():
         saved = load_checkpoint(last, "delete it to start the run over (best.pt keeps the best "
