@@ -145,9 +145,11 @@ def test_before_light_start_meets_a_random_light_at_a_random_phase():
         assert w.route.lanes[0] == w.ego.lane_id
         zones.add(int(z[0]))
         phases.add(int(w.light_state[town.stop_zone_light[z[0]]]))
-        f = RouteFollower()
-        labels = [w.step(f(w)) is not None and w.affected_by_red() for _ in range(200)]
-        stops += any(labels)
+        f, stopped = RouteFollower(), False
+        for _ in range(200):
+            w.step(f(w))
+            stopped |= w.affected_by_red()
+        stops += stopped
     assert len(zones) >= 8 and {GREEN, RED} <= phases
     assert stops >= 3     # 20 s from the start, many of the approaches end at a red light
     with pytest.raises(BevkitError, match="sim.start"):

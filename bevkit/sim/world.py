@@ -81,7 +81,7 @@ class World:
         self.t = 0.0
         self.dt = cfg.sim.dt
         nv, npd = resolve_density(town, cfg, self.rng, self.training)
-        lane, s = self._start_on_lane()
+        lane, s, self.light_clock_s = self._start_on_lane()
         p, h = town.lanes.position(np.array([lane]), np.array([s]))
         road = HighwayRoad(network=town.network, vehicles=[], np_random=None)
         self.ego = EgoVehicle(road, p[0].copy(), float(h[0]), 0.0, self._localise)
@@ -112,20 +112,19 @@ class World:
         self.reading = self.sensors.read(self.ego.position, self.ego.heading, 0.0, self.dt)
         return self
 
-    def _start_on_lane(self) -> tuple[int, float]:
-        """The ego's start (lane, arc length) for sim.start; sets the light clock's offset."""
+    def _start_on_lane(self) -> tuple[int, float, float]:
+        """The ego's start for sim.start: lane, arc length, and the light clock's offset (s)."""
         town, rng = self.town, self.rng
-        self.light_clock_s = 0.0
         if self.cfg.sim.start == "before_light" and len(town.stop_zone_lane):
             z = int(rng.integers(len(town.stop_zone_lane)))
             lane, line_s = int(town.stop_zone_lane[z]), float(town.stop_zone_s[z, 1])
             back = float(rng.uniform(BEFORE_LIGHT_M[0], min(BEFORE_LIGHT_M[1], line_s - 5.0)))
-            self.light_clock_s = float(rng.uniform(0.0, LIGHT_CLOCK_S))
-            return lane, max(1.0, line_s - back)
+            clock_s = float(rng.uniform(0.0, LIGHT_CLOCK_S))
+            return lane, max(1.0, line_s - back), clock_s
         # anywhere: a random road lane, away from its ends (a town without lights as well)
         roads = np.flatnonzero((town.road_of_lane >= 0) & (town.lanes.length > 30))
         lane = int(rng.choice(roads))
-        return lane, float(rng.uniform(5.0, town.lanes.length[lane] - 20.0))
+        return lane, float(rng.uniform(5.0, town.lanes.length[lane] - 20.0)), 0.0
 
     def _localise(self, xy, heading):
         lane, _, _, _ = self.town.lanes.localise(xy, heading)

@@ -45,20 +45,17 @@ def release(out: str | Path) -> None:
 
 
 def one_trainer_per_run(fn):
-    """Decorate a trainer whose ``out`` argument is its run folder: an existing folder is
-    claimed before the trainer starts, a new one when the trainer creates it (`claim`), and
-    both are released when it returns or fails."""
+    """Decorate a trainer whose ``out`` argument is its run folder and which `claim`s it once
+    created (after its input checks, so bad input still writes nothing): the claim is released
+    when the trainer returns or fails."""
     sig = inspect.signature(fn)
 
     @functools.wraps(fn)
     def locked(*args, **kwargs):
         bound = sig.bind(*args, **kwargs)
         bound.apply_defaults()
-        out = bound.arguments["out"]
         try:
-            if Path(out).is_dir():
-                claim(out)
             return fn(*args, **kwargs)
         finally:
-            release(out)
+            release(bound.arguments["out"])
     return locked
