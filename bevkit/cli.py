@@ -207,11 +207,13 @@ def cmd_train_supervised(args) -> int:
     _out_folder(args.out)
     device = _device(args.device)
     module = importlib.import_module(f"bevkit.train.{args.train_command}")
+    data = [d for item in args.data for d in item.split(",") if d]
+    data = data[0] if len(data) == 1 else data      # one folder is recorded as before
     opts = {}
     if args.train_command == "simplebev":
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
     elif args.train_command == "redlight":
-        opts = {"data": args.data,      # to count the train split's positives
+        opts = {"data": data,           # to count the train split's positives
                 "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
@@ -224,7 +226,7 @@ def cmd_train_supervised(args) -> int:
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
         init=args.init,
         num_workers=args.workers)
-    summary = train(task, cfg, args.data, args.out, progress=not args.quiet, device=device)
+    summary = train(task, cfg, data, args.out, progress=not args.quiet, device=device)
     from bevkit.train.supervised import is_main
     if is_main():           # under torchrun every rank returns the summary; one line is printed
         print(json.dumps(summary))
@@ -431,7 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("route", "the route-generation transformer"),
                        ("redlight", "the red-light classifier")):
         p = train.add_parser(name, help=f"train {what}; resumes from --out")
-        p.add_argument("--data", required=True, help="a bevkit dataset folder")
+        p.add_argument("--data", required=True, action="append", metavar="DATASET",
+                       help="a bevkit dataset folder; repeat it (or separate folders with "
+                            "commas) to train on several as one (same rig and BEV settings)")
         p.add_argument("--out", required=True, help="run folder (best.pt, last.pt, curve.png)")
         p.add_argument("--preset", default="cpu", choices=["paper", "cpu", "tiny"])
         if name == "simplebev":

@@ -150,6 +150,52 @@ def test_training_calibrates_on_held_out_train_episodes_and_eval_reports_both(
     assert "cam_front, cam_right" in md
 
 
+def test_training_on_two_datasets_reads_them_as_one(data, tmp_path, capsys):
+    from bevkit.data.dataset import ConcatBevDataset, open_split
+    other = tmp_path / "other"           # 2 Town03 train episodes, 1 Town03 val episode
+    _cli("collect", "--out", other, "--episodes", 3, "--seconds", 3, "--preset", "tiny",
+         "--towns", "Town03", "--val-share", 0.34, "--seed", 5, "--workers", 1, "--quiet")
+    kw = T.RedLightTask("tiny", {"model": {}}).dataset_kwargs()
+    both = open_split([data, other], "train", preset="tiny", **kw)
+    a = open_split(data, "train", preset="tiny", **kw)
+    b = open_split(other, "train", preset="tiny", **kw)
+    assert isinstance(both, ConcatBevDataset) and len(both) == len(a) + len(b) == 120
+    groups = np.concatenate(both.row_groups())
+    assert sorted(groups.tolist()) == list(range(120))       # every frame once
+    assert torch.equal(both[len(a) + 7]["cameras"], b[7]["cameras"])
+
+    out = tmp_path / "run"
+    _cli("train", "redlight", "--data", data, "--data", other, "--preset", "tiny", "--out", out,
+         "--quiet", "--threads", 1, "--steps", 4, "--calib-episodes", 1)
+    rec = json.loads((out / "best.json").read_text())
+    assert rec["dataset"] == [str(data), str(other)]
+    cal = rec["calibration"]                    # one held-out episode of each dataset
+    assert cal["episodes"] == {str(data): [0], str(other): [0]} and cal["frames"] == 30
+    assert rec["val"]["train_frames"] == 60     # each dataset's other train episode
+    # the same two, comma-separated, resume; one of them alone is another run
+    _cli("train", "redlight", "--data", f"{data},{other}", "--preset", "tiny", "--out", out,
+         "--quiet", "--threads", 1, "--steps", 6, "--calib-episodes", 1)
+    before = (out / "last.pt").read_bytes()
+    capsys.readouterr()
+    assert main(["train", "redlight", "--data", str(data), "--preset", "tiny", "--out",
+                 str(out), "--quiet", "--steps", "8", "--calib-episodes", "1"]) == 2
+    assert "different 'dataset_fingerprint'" in capsys.readouterr().err
+    assert (out / "last.pt").read_bytes() == before
+    # a dataset named twice, or one recorded with another rig, is refused before any work
+    assert main(["train", "redlight", "--data", f"{data},{data}", "--preset", "tiny",
+                 "--out", str(tmp_path / "twice"), "--quiet"]) == 2
+    assert "given twice" in capsys.readouterr().err
+    moved = tmp_path / "moved"
+    shutil.copytree(other, moved)
+    meta = json.loads((moved / "meta.json").read_text())
+    meta["cameras"]["calibration"]["cameras"][0]["K"][0][0] += 1.0
+    (moved / "meta.json").write_text(json.dumps(meta))
+    assert main(["train", "redlight", "--data", str(data), "--data", str(moved), "--preset",
+                 "tiny", "--out", str(tmp_path / "rig"), "--quiet"]) == 2
+    assert "differ in their camera rig" in capsys.readouterr().err
+    assert not (tmp_path / "twice").exists() and not (tmp_path / "rig").exists()
+
+
 def test_apply_calibrated_threshold_makes_it_the_decision_threshold(data, tmp_path):
     """`--apply-calibrated-threshold`: best.json's threshold (the closed loop's) becomes the
     calibrated one, and train.json records the choice, so a resume keeps it."""

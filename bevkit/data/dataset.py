@@ -54,10 +54,10 @@ from bevkit.render.bev import BEV_LAYERS, LAYER_INDEX, history_indices, roach_st
 
 try:
     import torch
-    from torch.utils.data import Dataset, Sampler
+    from torch.utils.data import ConcatDataset, Dataset, Sampler
 except ImportError:  # pragma: no cover
     torch = None
-    Dataset, Sampler = object, object
+    ConcatDataset, Dataset, Sampler = object, object, object
 
 FIELDS = ("cameras", "masks", "layers", "bev", "red_light", "targets", "control", "executed",
           "measurements")
@@ -349,6 +349,30 @@ class BevDataset(Dataset):
         return groups
 
 
+class ConcatBevDataset(ConcatDataset):
+    """Several datasets read as one (training on more than one collection): torch's
+    ConcatDataset, plus the `row_groups` of every part at its offset, so
+    `RowGroupShuffleSampler` mixes row groups of all parts. The parts must give the same
+    fields (the caller builds them with the same arguments)."""
+
+    def __init__(self, parts: list[BevDataset]):
+        super().__init__(parts)
+        self.parts = list(parts)
+
+    def row_groups(self) -> list[np.ndarray]:
+        offsets = [0] + [int(c) for c in self.cumulative_sizes[:-1]]
+        return [g + off for part, off in zip(self.parts, offsets) for g in part.row_groups()]
+
+
+def open_split(roots, split: str, episodes=None, **kw):
+    """The ``split`` of one dataset folder, or of several as one `ConcatBevDataset`.
+    ``episodes``: None, or per root the episode ids to keep (a list of the same length)."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    episodes = episodes if episodes is not None else [None] * len(roots)
+    parts = [BevDataset(r, split, episodes=e, **kw) for r, e in zip(roots, episodes)]
+    return parts[0] if len(parts) == 1 else ConcatBevDataset(parts)
+
+
 class RowGroupShuffleSampler(Sampler):
     """Shuffles row groups, then the frames inside each: random order, cache-friendly reads.
     With ``window`` = W > 1 the shuffled groups are taken W at a time and the frames of those W
@@ -356,8 +380,8 @@ class RowGroupShuffleSampler(Sampler):
     of a few seconds of one episode; give the dataset ``cache_row_groups >= W`` to read each
     group once. Call `set_epoch(k)` for a new order each epoch."""
 
-    def __init__(self, dataset: BevDataset, shuffle: bool = True, seed: int = 0,
-                 window: int = 1):
+    def __init__(self, dataset: BevDataset | ConcatBevDataset, shuffle: bool = True,
+                 seed: int = 0, window: int = 1):
         self.groups = dataset.row_groups()
         self.shuffle = shuffle
         self.seed = int(seed)
@@ -386,5 +410,5 @@ class RowGroupShuffleSampler(Sampler):
             yield from rng.permutation(block).tolist()
 
 
-__all__ = ["BevDataset", "RowGroupShuffleSampler", "pool_layers", "read_meta", "read_episodes",
+__all__ = ["BevDataset", "ConcatBevDataset", "open_split", "RowGroupShuffleSampler", "pool_layers", "read_meta", "read_episodes",
            "open_shard", "FIELDS", "MASK_CLASSES", "POOL"]

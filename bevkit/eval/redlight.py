@@ -211,12 +211,13 @@ def evaluate(ckpt, data, split: str = "val", frames: int = 0, batch_size: int = 
                       "f1": cal["all"]["f1"], "f1_near": (cal["near"] or {}).get("f1"),
                       "f1_far": (cal["far"] or {}).get("f1")}
     balance = None
-    train_data = rec.get("dataset")
-    for root in (train_data, data):          # the train split of the training dataset
-        if root and (Path(root) / "episodes.parquet").exists():
+    train_data = rec.get("dataset")          # a folder, or a list of them
+    for roots in (train_data, data):         # the train split of the training dataset(s)
+        roots = [roots] if isinstance(roots, (str, Path)) else list(roots or [])
+        if roots and all((Path(r) / "episodes.parquet").exists() for r in roots):
             try:
-                balance = T.class_balance(root, "train")
-                balance["dataset"] = str(root)
+                balance = T.train_balance(roots)
+                balance["dataset"] = str(roots[0]) if len(roots) == 1 else list(map(str, roots))
             except Exception:  # noqa: BLE001  (a moved dataset only loses this line)
                 balance = None
             break

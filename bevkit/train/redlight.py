@@ -132,6 +132,16 @@ def class_balance(root, split: str = "train", exclude=()) -> dict:
             "positive_share": positives / frames if frames else 0.0}
 
 
+def train_balance(roots, calib_episodes: int = 0) -> dict:
+    """`class_balance` of the train split over one or several dataset folders, less each one's
+    ``calib_episodes`` calibration episodes."""
+    roots = [roots] if isinstance(roots, (str, Path)) else list(roots)
+    parts = [class_balance(r, "train", calibration_episodes(r, calib_episodes)) for r in roots]
+    frames, positives = sum(p["frames"] for p in parts), sum(p["positives"] for p in parts)
+    return {"split": "train", "frames": frames, "positives": positives,
+            "positive_share": positives / frames if frames else 0.0}
+
+
 def calibration_episodes(root, n: int) -> list[int]:
     """The ``n`` train episodes held out for the threshold calibration: round-robin over the
     towns (sorted), the lowest episode ids first, so every town (both light styles) is in."""
@@ -253,7 +263,7 @@ class RedLightTask(Task):
         self.crop_jitter = crop_jitter_of(options.get("crop_jitter"), self.cfg)
         if self.hold_s < 0:                       # refused before training, not at its end
             raise BevkitError(f"--hold-s must be >= 0 s (got {self.hold_s:g}); 0 is no hold")
-        self.held_out: list[int] = []
+        self.held_out: dict[str, list[int]] = {}     # dataset folder -> calibration episodes
 
     def canonical_model_config(self, d: dict) -> dict:
         try:                 # fills fields added since the run started (front-only 'cameras')
@@ -267,9 +277,8 @@ class RedLightTask(Task):
         cols = [c.get("name") for c in meta.get("columns", [])]
         if cols and "red_light" not in cols:
             raise BevkitError("the dataset records no 'red_light' column")
-        if self.data is not None:
-            self.balance = class_balance(self.data, "train",
-                                         calibration_episodes(self.data, self.calib_episodes))
+        if self.data is not None and self.balance is None:    # once, over all the datasets
+            self.balance = train_balance(self.data, self.calib_episodes)
             b = self.balance
             print(f"redlight: train split {b['frames']} frames, {b['positives']} red-light "
                   f"positives ({100 * b['positive_share']:.1f} %), pos_weight "
@@ -277,26 +286,30 @@ class RedLightTask(Task):
 
     def train_episodes(self, root) -> list[int] | None:
         from bevkit.data.dataset import read_episodes
-        self.held_out = calibration_episodes(root, self.calib_episodes)
-        if not self.held_out:
+        held = self.held_out[str(root)] = calibration_episodes(root, self.calib_episodes)
+        if not held:
             return None
         ep = read_episodes(Path(root)).to_pydict()
         return [int(e) for e, sp in zip(ep["episode_id"], ep["split"])
-                if sp == "train" and int(e) not in self.held_out]
+                if sp == "train" and int(e) not in held]
 
-    def finish(self, out: Path, data: Path, device) -> None:
-        """Calibrate best.pt's decision threshold (module docstring) into best.json."""
+    def finish(self, out: Path, roots: list[Path], device) -> None:
+        """Calibrate best.pt's decision threshold (module docstring) into best.json, on the
+        calibration episodes of every dataset trained on."""
         import json
-        from bevkit.data.dataset import BevDataset
+        from bevkit.data.dataset import open_split
         model, rec = load(out, device=device)
-        ds = BevDataset(data, "train", preset=self.preset, episodes=self.held_out or None,
+        held = [self.held_out.get(str(r)) or None for r in roots]
+        ds = open_split(roots, "train", episodes=held, preset=self.preset,
                         **self.dataset_kwargs())
         idx = range(0, len(ds), CALIB_STRIDE)
         y, s = score(model, ds, idx, device=device)
         t = rl.best_threshold(y, s)
+        episodes = (held[0] if len(roots) == 1 else
+                    {str(r): h for r, h in zip(roots, held) if h}) or "all (seen in training)"
         cal = {"split": "train", "stride": CALIB_STRIDE, "frames": len(idx),
-               "positives": int(y.sum()), "held_out": bool(self.held_out),
-               "episodes": self.held_out or "all (seen in training)", "threshold": t,
+               "positives": int(y.sum()), "held_out": any(held),
+               "episodes": episodes, "threshold": t,
                "f1": rl.metrics(y, s, t)["f1"], "f1_at_0.5": rl.metrics(y, s, 0.5)["f1"],
                "applied": self.apply_calibration}
         rec.update(threshold=t if self.apply_calibration else 0.5, calibration=cal,
@@ -447,7 +460,8 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
                     cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
                     hold_s=None, crop_jitter=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
-    ``data`` (the dataset folder) lets the task count the train split's positives.
+    ``data`` (the dataset folder, or a list of them) lets the task count the train split's
+    positives.
     ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s`` and
     ``crop_jitter`` default to what the run folder ``out`` records when it holds a run (so a
     resume keeps them), else to the preset's (the calibrated threshold is not applied)."""
@@ -469,7 +483,9 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
         hold_s = rec.get("hold_s", 0.0)
     if crop_jitter is None:
         crop_jitter = rec.get("crop_jitter", CROP_JITTER[preset])
-    opts = {"data": None if data is None else str(data), "model": model,
+    opts = {"data": None if data is None else (
+                str(data) if isinstance(data, (str, Path)) else [str(d) for d in data]),
+            "model": model,
             "pos_weight": rl.DEFAULT_POS_WEIGHT if pos_weight is None else float(pos_weight),
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer),
@@ -481,6 +497,6 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
 
 
 __all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
-           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "calibration_episodes", "check_cameras",
+           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "train_balance", "calibration_episodes", "check_cameras",
            "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
            "task_and_config", "threshold_of", "hold_of"]

@@ -95,6 +95,35 @@ def dataset_fingerprint(meta: dict) -> str:
     return h.hexdigest()[:16]
 
 
+def datasets_fingerprint(metas: list[dict]) -> str:
+    """One dataset's fingerprint, or a hash of several in their order (training on several)."""
+    prints = [dataset_fingerprint(m) for m in metas]
+    return prints[0] if len(prints) == 1 else hashlib.sha256("+".join(prints).encode()
+                                                             ).hexdigest()[:16]
+
+
+def data_roots(data) -> list[Path]:
+    """``data`` (a folder, or a list of folders) as a list of Paths, each named once."""
+    roots = [Path(d) for d in ([data] if isinstance(data, (str, Path)) else data)]
+    if not roots:
+        raise BevkitError("no dataset given; pass --data DATASET (repeat it for several)")
+    if len(set(roots)) < len(roots):
+        raise BevkitError(f"a dataset is given twice in --data ({', '.join(map(str, roots))}); "
+                          "name each once")
+    return roots
+
+
+def check_same_recording(roots: list[Path], metas: list[dict]) -> None:
+    """Datasets trained on as one must share the camera rig and the BEV geometry."""
+    for key, what in (("cameras", "camera rig (names, size, calibration)"),
+                      ("bev", "BEV geometry")):
+        for root, meta in zip(roots[1:], metas[1:]):
+            if meta.get(key) != metas[0].get(key):
+                raise BevkitError(f"{root} and {roots[0]} differ in their {what} ('{key}' in "
+                                  "meta.json); train on datasets collected with the same rig "
+                                  "and BEV settings")
+
+
 def git_revision() -> str:
     from bevkit.agents import git_revision as rev
     return rev()
@@ -122,8 +151,8 @@ class Task(abc.ABC):
         """Raise a BevkitError if the dataset cannot serve this task."""
 
     def train_episodes(self, root: Path) -> list[int] | None:
-        """The train-split episode ids to train on (None: all of them); a task may hold some
-        out, e.g. the red-light threshold calibration."""
+        """The train-split episode ids of the dataset ``root`` to train on (None: all of them);
+        a task may hold some out, e.g. the red-light threshold calibration."""
         return None
 
     # model
@@ -168,8 +197,9 @@ class Task(abc.ABC):
     def val_result(self, acc) -> dict:
         """(abstract)"""
 
-    def finish(self, out: Path, data: Path, device) -> None:
-        """Called once a run is complete (rank 0), e.g. to calibrate best.json's threshold."""
+    def finish(self, out: Path, roots: list[Path], device) -> None:
+        """Called once a run is complete (rank 0), with the dataset folders it trained on, e.g.
+        to calibrate best.json's threshold."""
 
 
 def _to(batch: dict, device) -> dict:
@@ -370,24 +400,29 @@ def augment_rng(seed: int, step: int) -> np.random.Generator:
 def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
           progress: bool = True, device: str | None = None, stop_after: int | None = None) -> dict:
     """Train (or resume) ``task`` on the dataset ``data`` into the run folder ``out``.
+    ``data`` may be a list of dataset folders, read as one (their splits concatenated).
     ``stop_after`` stops after that many optimiser steps in this call (tests of resume).
     Under torchrun every rank calls this; see `setup_distributed`."""
     from tqdm import tqdm
-    from bevkit.data.dataset import BevDataset, RowGroupShuffleSampler, read_meta
+    from bevkit.data.dataset import RowGroupShuffleSampler, open_split, read_meta
     from bevkit.models.checkpoint import load_checkpoint
 
-    data, out = Path(data), Path(out)
-    meta = read_meta(data)
-    task.check_data(meta)
-    fingerprint = dataset_fingerprint(meta)
+    roots, out = data_roots(data), Path(out)
+    data = roots[0] if len(roots) == 1 else " + ".join(map(str, roots))   # for messages
+    metas = [read_meta(r) for r in roots]
+    check_same_recording(roots, metas)
+    for meta in metas:
+        task.check_data(meta)
+    meta = metas[0]
+    fingerprint = datasets_fingerprint(metas)
     device = setup_distributed(device)
     world = world_size()
     torch.set_num_threads(max(1, cfg.threads))
     kw = task.dataset_kwargs()
-    train_ds = BevDataset(data, "train", preset=cfg.preset,
+    train_ds = open_split(roots, "train", preset=cfg.preset,
                           cache_row_groups=max(3, cfg.shuffle_window + 1),
-                          episodes=task.train_episodes(data), **kw)
-    val_ds = BevDataset(data, "val", preset=cfg.preset, **kw)
+                          episodes=[task.train_episodes(r) for r in roots], **kw)
+    val_ds = open_split(roots, "val", preset=cfg.preset, **kw)
     if len(train_ds) == 0:
         raise BevkitError(f"{data}: the train split is empty; collect more episodes (with "
                           f"--val-share below 1: this may be an evaluation-only collection)")
@@ -411,7 +446,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         raise BevkitError(f"unknown schedule '{cfg.schedule}' (onecycle or constant)")
 
     run = {"task": task.name, "preset": cfg.preset, "train": cfg.to_dict(),
-           "model_config": task.model_config(model), "dataset": str(data),
+           "model_config": task.model_config(model),
+           "dataset": str(roots[0]) if len(roots) == 1 else [str(r) for r in roots],
            "dataset_fingerprint": fingerprint, "seed": cfg.seed, "bevkit_version": __version__,
            # train.batch_size is per process; a step averages the gradients of all of them
            "batch": {"per_process": cfg.batch_size, "processes": world,
@@ -550,7 +586,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     if is_main():
         save_last()
         if stopped != "stop_after":          # a complete run (an interrupted one resumes)
-            task.finish(out, data, device)
+            task.finish(out, roots, device)
     wall = time.perf_counter() - t_loop
     # every rank returns rank 0's summary, once the run folder is complete
     return from_main({
