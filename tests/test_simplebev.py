@@ -224,3 +224,47 @@ def test_pretrained_backbone_loads_from_a_local_file(tmp_path):
     m = build("tiny", pretrained=str(path))
     np.testing.assert_array_equal(m.backbone.state_dict()["conv_stem.weight"].numpy(),
                                   full.state_dict()["conv_stem.weight"].numpy())
+
+
+# -------------------------------------------------------------------------------------------------
+# tools/mask_iou_bounds.py (what the raster allows, reports/cpu/simplebev.md)
+# -------------------------------------------------------------------------------------------------
+def _bounds_tool():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "tools" / "mask_iou_bounds.py"
+    spec = importlib.util.spec_from_file_location("mask_iou_bounds", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_mask_bounds_perturb_exactly():
+    import numpy as np
+    tool = _bounds_tool()
+    m = np.zeros((8, 8), bool)
+    m[2:6, 3] = True                                     # a 1 px line, 4 px long
+    right = tool.shifted(m, 0, 1)
+    assert right[2:6, 4].all() and right.sum() == 4 and not (right & m).any()
+    edge = np.zeros((8, 8), bool)
+    edge[0, 0] = True
+    assert not tool.shifted(edge, -1, 0).any()          # leaves the grid, does not wrap
+    p = tool.perturbations(m, 4, "lane")
+    assert len(p["shift_1px"]) == 4 and all(s.sum() == 4 for s in p["shift_1px"][2:])
+    assert p["dilate_1px"][0].sum() == 4 + 4 + 4 + 2    # both sides and both ends
+    assert not p["erode_1px"][0].any()                   # a 1 px line vanishes
+    # max pooling (lane) to 4x4 cells of 2 px, then back up: the line becomes 2 px wide
+    vox = p["voxel_grid"][0]
+    assert vox.shape == (8, 8) and vox[2:6, 2:4].all() and vox.sum() == 8
+
+
+def test_mask_bounds_cli_prints_bounds_for_a_dataset(two_town_tiny_dataset, capsys):
+    import json
+    tool = _bounds_tool()
+    tool.main(["--data", str(two_town_tiny_dataset), "--split", "all", "--preset", "tiny",
+               "--frames", "10", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] == 10 and out["bev_px"] == 48 and out["voxel_grid"] == 48
+    lane = out["iou"]["lane"]
+    assert lane["voxel_grid"] == 1.0                     # the tiny grid is the output size
+    assert 0.0 <= lane["shift_1px"] < 1.0 and 0.0 < out["pixel_share"]["road"] < 1.0

@@ -72,6 +72,7 @@ from torch.distributions import Beta, kl_divergence
 from bevkit import BevkitError
 from bevkit.models.roach_policy import RoachPolicy, log_prob_x
 from bevkit.train.runlock import claim, one_trainer_per_run
+from bevkit.train.stack_buffer import StackBuffer
 
 # exploration priors (alpha, beta) on the Beta of x = (a + 1) / 2
 PRIOR_GO = (2.5, 1.0)
@@ -314,14 +315,19 @@ def imitation_loss(dist: Beta, x: torch.Tensor, concentration: float,
     return (w * kl).sum() / w.sum()
 
 
-def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progress=True):
-    """DAgger on the autopilot (see the module docstring). Returns (obs, infos, stats)."""
+def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progress=True,
+                        obs: str = "privileged"):
+    """DAgger on the autopilot (see the module docstring); ``obs`` names the observation
+    pipeline, whose channels the label buffer packs. Returns (obs, infos, stats)."""
     from tqdm import tqdm
+
+    from bevkit.env.pipelines import Pipeline
+    channel_names = Pipeline(obs).channel_names
     N = ppo.n_envs
     per_round = max(N, ppo.bc_steps // max(1, ppo.bc_rounds)) // N          # steps per env
     total = per_round * N * ppo.bc_rounds
     bev0 = torch.as_tensor(o["bev"])
-    D_bev = torch.zeros((total,) + bev0.shape[1:], dtype=torch.uint8)
+    D_bev = StackBuffer(total, channel_names, *bev0.shape[2:])     # 2 bits a pixel, lossless
     D_meas = torch.zeros((total, o["measurements"].shape[1]))
     D_x = torch.zeros((total, 2))
     D_ret = torch.zeros(total)
@@ -345,7 +351,8 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
                 x_pol = policy.dist(bev, meas)[0].sample().clamp(1e-4, 1 - 1e-4)
             use_expert = torch.from_numpy(rng.random(N) < beta)
             x = torch.where(use_expert[:, None], x_exp, x_pol)
-            D_bev[n:n + N], D_meas[n:n + N], D_x[n:n + N] = bev, meas, x_exp
+            D_bev.put(n, bev)
+            D_meas[n:n + N], D_x[n:n + N] = meas, x_exp
             n += N
             o, rwd, term, trunc, infos = envs.step((2 * x - 1).numpy())
             rew[t] = torch.as_tensor(rwd, dtype=torch.float32)
@@ -376,7 +383,7 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
                 meas[drop, 0] = torch.rand(int(drop.sum()))              # throttle [0, 1]
                 meas[drop, 1] = torch.rand(int(drop.sum())) * 2 - 1      # steer [-1, 1]
                 meas[drop, 2] = torch.rand(int(drop.sum()))              # brake [0, 1]
-                dist, value = policy.dist(D_bev[mb], meas)
+                dist, value = policy.dist(D_bev.get(mb), meas)
                 nll = imitation_loss(dist, D_x[mb], ppo.bc_concentration, ppo.bc_brake_weight)
                 v_loss = 0.5 * ((value - D_ret[mb]) ** 2).mean()
                 loss = nll + ppo.vf_coef * v_loss / ret_var
@@ -581,7 +588,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         return ev
 
     if warm_started_now:
-        o, infos, state["bc"] = imitation_warmstart(policy, envs, o, infos, ppo, seed, progress)
+        o, infos, state["bc"] = imitation_warmstart(policy, envs, o, infos, ppo, seed, progress,
+                                                       obs)
         if ppo.eval_every:
             ev = evaluate_and_select(0, "imitation warm start")
             print(f"after the warm start: DS {ev['DS']:.3f} RC {ev['RC']:.3f} "
