@@ -249,7 +249,8 @@ def test_mask_bounds_perturb_exactly():
     edge = np.zeros((8, 8), bool)
     edge[0, 0] = True
     assert not tool.shifted(edge, -1, 0).any()          # leaves the grid, does not wrap
-    p = tool.perturbations(m, 4, "lane")
+    p = tool.perturbations(m[None], 4, ("lane",))         # a stack of one class
+    p = {kind: [x[0] for x in preds] for kind, preds in p.items()}
     assert len(p["shift_1px"]) == 4 and all(s.sum() == 4 for s in p["shift_1px"][2:])
     assert p["dilate_1px"][0].sum() == 4 + 4 + 4 + 2    # both sides and both ends
     assert not p["erode_1px"][0].any()                   # a 1 px line vanishes

@@ -318,7 +318,8 @@ def imitation_loss(dist: Beta, x: torch.Tensor, concentration: float,
 def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progress=True,
                         obs: str = "privileged"):
     """DAgger on the autopilot (see the module docstring); ``obs`` names the observation
-    pipeline, whose channels the label buffer packs. Returns (obs, infos, stats)."""
+    pipeline, whose channels the label buffer packs. Returns (o, infos, stats): the vector
+    env's last observation and infos, and the warm start's statistics."""
     from tqdm import tqdm
 
     from bevkit.env.pipelines import Pipeline

@@ -38,8 +38,8 @@ class StackBuffer:
             raise BevkitError("StackBuffer needs a little-endian host (x86, ARM)")
         names = list(channel_names)
         self.shape = (len(names), int(height), int(width))
-        levels = [channel_levels(n) for n in names]
         self.names = names
+        self.levels = levels = [channel_levels(n) for n in names]
         self.packed_ch = [c for c, lv in enumerate(levels) if lv is not None]
         self.raw_ch = [c for c, lv in enumerate(levels) if lv is None]
         self.w4 = (self.shape[2] + 3) // 4
@@ -91,10 +91,10 @@ class StackBuffer:
         if not torch.equal(back, v):
             k = int((back != v).nonzero()[0, 1])
             c = self.packed_ch[k]
-            bad = sorted(set(torch.unique(v[:, k]).tolist()) - set(channel_levels(self.names[c])))
+            bad = sorted(set(torch.unique(v[:, k]).tolist()) - set(self.levels[c]))
             raise BevkitError(f"channel '{self.names[c]}' holds the value(s) {bad}, not its "
-                              f"levels {channel_levels(self.names[c])}; the observation is not "
-                              f"the SPEC 7 stack this buffer packs")
+                              f"levels {self.levels[c]}; the observation is not the SPEC 7 "
+                              f"stack this buffer packs")
 
     def _unpack(self, p: torch.Tensor) -> torch.Tensor:
         """(B, Cp, H, W4) packed bytes -> (B, Cp, H, W) values."""
