@@ -218,6 +218,7 @@ def cmd_train_supervised(args) -> int:
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "hold_s": args.hold_s, "crop_jitter": _crop_jitter(args.crop_jitter),
+                "turn_jitter": args.turn_jitter,
                 "out": args.out}        # a resume keeps the cameras the run records
     elif args.train_command == "route":
         opts = {"shift_m": args.ego_shift, "shift_p": args.ego_shift_p}
@@ -461,6 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--crop-jitter", metavar="DX,DY",
                            help="move each training frame's crop boxes by up to DX, DY pixels "
                                 "of the recorded image (default: none; a resume keeps the run's)")
+            p.add_argument("--turn-jitter", metavar="DEG",
+                           help="warp each training frame's views as if the ego were turned by "
+                                "up to DEG degrees (default: none; a resume keeps the run's; "
+                                "docs/perception.md)")
             p.add_argument("--calib-episodes", type=_non_negative(int),
                            help="train episodes held out to calibrate the decision threshold "
                                 "(default: the preset's, cpu 6; 0: the training frames)")

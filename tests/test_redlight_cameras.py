@@ -608,6 +608,39 @@ def test_a_jittered_run_records_its_jitter_and_resumes_with_it(data, tmp_path):
                  str(tmp_path / "bad"), "--quiet", "--crop-jitter", "4"]) == 2
 
 
+def test_turn_jitter_turns_all_of_a_frames_views_by_one_angle(data, tmp_path):
+    """--turn-jitter: each frame's cameras are warped by `turn_views` with one angle drawn in
+    [-DEG, DEG] from the step's rng (reproducible), the rig read from the dataset's recorded
+    calibration at the fed size; bad values are refused; a run records it and resumes with it."""
+    from bevkit.data.dataset import read_meta
+    from bevkit.render.camera import CameraRig, turn_views
+    meta = read_meta(Path(data))
+    task, _ = T.task_and_config("cpu", turn_jitter=6, shuffle_buffer=0, out=tmp_path / "t")
+    task.check_data(meta)
+    W, H = task.cfg.camera_size
+    rig = CameraRig.from_dict(meta["cameras"]["calibration"]).scaled(W, H)
+    x = torch.from_numpy(np.random.default_rng(1).integers(0, 256, (5, 2, 3, H, W), np.uint8))
+    got = task.turned(x, np.random.default_rng(3))
+    angles = np.random.default_rng(3).uniform(-6, 6, 5)
+    cams = [rig[c] for c in task.cfg.cameras]
+    for k in range(5):
+        assert torch.equal(got[k], torch.from_numpy(turn_views(x[k].numpy(), cams, angles[k])))
+    assert not torch.equal(got, x)
+    batch = {"frame": torch.arange(5), "red_light": torch.zeros(5), "cameras": x}
+    a = task.augment(batch, np.random.default_rng(0))["cameras"]
+    assert torch.equal(a, task.augment(batch, np.random.default_rng(0))["cameras"])
+    for bad in (-1, 31, "left", float("nan")):
+        with pytest.raises(BevkitError, match="--turn-jitter must be a number of degrees"):
+            T.task_and_config("cpu", turn_jitter=bad)
+    out = tmp_path / "turn"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 2, "--calib-episodes", 0, "--turn-jitter", "4.5")
+    run = json.loads((out / "train.json").read_text())
+    assert run["train"]["options"]["turn_jitter"] == 4.5
+    assert T.task_and_config("tiny", out=out)[0].turn_jitter == 4.5
+    assert T.task_and_config("tiny", out=tmp_path / "new")[0].turn_jitter == 0.0
+
+
 def test_a_cpu_run_from_before_crops_resumes_without_one(tmp_path):
     """The cpu preset cuts the far-side crop now; a run folder whose train.json predates crops
     (`runs/redlight-cpu-x3`, the committed checkpoint's run) resumes as it was trained."""
@@ -725,3 +758,25 @@ def test_init_starts_a_run_from_another_runs_weights_and_refuses_another_model(d
     _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
          "--threads", 1, "--steps", 2, "--calib-episodes", 1, "--init", run2)
     assert json.loads((out / "train.json").read_text())["train"]["init"] == str(run2)
+
+
+def test_init_may_move_a_crop_box_but_not_change_the_views(data, tmp_path):
+    """--init from a run whose crop box sits elsewhere loads its weights (the box only picks
+    the pixels resized to the input); another count of crops, or no crop, is refused."""
+    from bevkit.train.supervised import init_weights, load_state
+    src = tmp_path / "box"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", src, "--quiet",
+         "--threads", 1, "--steps", 1, "--calib-episodes", 0,
+         "--crop", "cam_front:0.375,0.125,0.5,0.5")
+    moved, _ = T.task_and_config("tiny", crops=[["cam_front", 0.3, 0.2, 0.4, 0.4]],
+                                 out=tmp_path / "m")
+    m = moved.build_model()
+    init_weights(m, src, moved, moved.model_config(m))
+    want = load_state(src)
+    assert all(torch.equal(v, want[k]) for k, v in m.state_dict().items())
+    for crops in ([], [["cam_front", 0.3, 0.2, 0.4, 0.4]] * 2):
+        other, _ = T.task_and_config("tiny", crops=crops, out=tmp_path / f"o{len(crops)}")
+        m = other.build_model()
+        with pytest.raises(BevkitError, match=r"model config differs from this run's in "
+                                              r"\['crops'\]"):
+            init_weights(m, src, other, other.model_config(m))

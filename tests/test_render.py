@@ -293,3 +293,76 @@ def test_red_lamp_centre_projects_onto_the_rendered_red_lamp(name):
             assert depth > 0 and xs.size >= 4, f"{where}: {xs.size} red px"
             assert abs(xs.mean() - uv[0]) < 1.0 and abs(ys.mean() - uv[1]) < 1.0, \
                 f"{where}: red px centroid ({xs.mean():.1f}, {ys.mean():.1f}), lamp {uv}"
+
+
+def test_turn_homography_is_the_rotation_about_the_camera_centre():
+    """`Camera.turn_homography(d)` maps where a point projects to where it projects once the
+    ego turned by d about the camera's vertical axis (exact for every camera of the rig), and a
+    left turn moves a point straight ahead right by f tan(d)."""
+    rng = np.random.default_rng(0)
+    for cam in default_rig():
+        c = cam.position
+        ahead = cam.R_cam_from_ego.T @ np.array([0.0, 0.0, 1.0])
+        pts = c + 20.0 * ahead + rng.normal(0.0, 4.0, (200, 3))
+        for deg in (5.5, -3.0, 12.0):
+            a = math.radians(deg)
+            rz_inv = np.array([[math.cos(a), math.sin(a), 0], [-math.sin(a), math.cos(a), 0],
+                               [0, 0, 1.0]])                # ego-frame points after a left turn
+            uv, depth = cam.project_ego(pts)
+            uv2, depth2 = cam.project_ego(c + (pts - c) @ rz_inv.T)
+            h = np.c_[uv, np.ones(len(uv))] @ cam.turn_homography(deg).T
+            ok = (depth > 1.0) & (depth2 > 1.0)
+            assert ok.sum() > 150
+            assert np.abs(h[ok, :2] / h[ok, 2:] - uv2[ok]).max() < 1e-9
+    front = default_rig()["cam_front"]
+    cx, cy = front.principal_point
+    h = front.turn_homography(5.0) @ np.array([cx, cy, 1.0])
+    assert h[0] / h[2] - cx == pytest.approx(front.focal * math.tan(math.radians(5.0)), abs=1e-9)
+    assert h[1] / h[2] == pytest.approx(cy, abs=1e-9)
+    assert np.allclose(front.turn_homography(0.0), np.eye(3))
+
+
+def test_turned_views_put_the_lamp_where_a_turned_ego_sees_it():
+    """`turn_views` of a rendering looks like the rendering with the ego turned: a far-side red
+    lamp's centroid lands within 1 px of where the renderer draws it for the ego turned by the
+    same angle about the front camera; the filled-in edge strip repeats the border pixels."""
+    from bevkit.render.camera import turn_views
+    town = get_town("Town05")
+    r = CameraRenderer(town)
+    cam = r.rig["cam_front"]
+    li = 2
+    xy, yaw, _ = ego_at_light(town, li, 3.0)
+    cam_xy = np.asarray(xy) + cam.x * np.array([math.cos(yaw), math.sin(yaw)])
+
+    def red_centroid(img):
+        red, _ = _lamp_pixels(img)
+        ys, xs = np.nonzero(red)
+        assert xs.size >= 4
+        return xs.mean(), ys.mean()
+
+    def render(xy_, yaw_):
+        snap = empty_snapshot(xy_, yaw_, len(town.lights))
+        snap.light_state = np.full(len(town.lights), 1)
+        snap.light_state[li] = 2
+        return r.render(snap, preset("noon"))
+
+    base = render(xy, yaw)
+    for deg in (-5.5, 4.0):
+        a = yaw + math.radians(deg)          # the ego turned about the front camera's centre
+        turned = render(cam_xy - cam.x * np.array([math.cos(a), math.sin(a)]), a)
+        views = turn_views(np.stack([base[n] for n in r.rig.names]), list(r.rig), deg)
+        u, v = red_centroid(views[r.rig.names.index("cam_front")])
+        u2, v2 = red_centroid(turned["cam_front"])
+        assert abs(u - u2) < 1.0 and abs(v - v2) < 1.0, (deg, (u, v), (u2, v2))
+        assert abs(u - red_centroid(base["cam_front"])[0]) > 8      # it did move
+    left = turn_views(base["cam_front"][None], [cam], 10.0)[0]      # the image moves right
+    # the strip brought in from outside repeats the edge column: each of its pixels is a
+    # (bilinear) mix of two vertically adjacent edge pixels
+    edge = base["cam_front"][:, 0].astype(float)
+    a_, b_ = edge[:-1][None], edge[1:][None]
+    px = left[:, :5].reshape(-1, 1, 3).astype(float)
+    t = np.clip(((px - b_) * (a_ - b_)).sum(-1, keepdims=True)
+                / np.maximum(((a_ - b_) ** 2).sum(-1, keepdims=True), 1e-9), 0.0, 1.0)
+    assert np.abs(px - (t * a_ + (1 - t) * b_)).max(-1).min(-1).max() <= 1.5
+    with pytest.raises(BevkitError, match="scale the camera"):
+        turn_views(base["cam_front"][None, ::2, ::2], [cam], 1.0)

@@ -1,15 +1,19 @@
 """What a red-light checkpoint's decision at some stops rests on (issue 6 diagnosis): the mean
-score of an episode's red frames with parts of the input set to grey, and with the far-side crop
-box moved sideways under unchanged weights.
+score of an episode's red frames with parts of the input set to grey, with the far-side crop
+box moved sideways, and with every view turned as if the ego's heading differed, all under
+unchanged weights.
 
     python tools/redlight_ablate.py --ckpt runs/RED --data datasets/cpu-far-test --episodes 25 \
-        [--split val] [--stride 4] [--shifts 0,-0.03,-0.06] [--json]
+        [--split val] [--stride 4] [--shifts 0,-0.03,-0.06] [--turns 0,5.5,-5.5] [--json]
 
 Grey inputs (0.5 in [0, 1] units, the image mean): the right camera; the front camera outside
 the crop box; both; the front camera left of the box. A score that rises when some context is
 greyed says that context pulls the decision down. Box shifts move every crop's x0 by the given
 fractions of the image width. A score that swings as the box moves says the model has learned
-where the lamp usually sits, not to find it. Every ``--stride``-th red frame of the episodes is
+where the lamp usually sits, not to find it. Turns (degrees, + = left) warp every camera's
+image by `bevkit.render.camera.turn_views`, the whole scene moving together (the box stays):
+a score that recovers when a stop's views are turned back by the ego's heading error says the
+heading is what the model failed on. Every ``--stride``-th red frame of the episodes is
 scored, in one batch.
 """
 
@@ -19,6 +23,7 @@ import argparse
 import json
 from dataclasses import replace
 
+import numpy as np
 import torch
 
 GREY = 0.5
@@ -77,6 +82,18 @@ def box_shifts(model, x: torch.Tensor, shifts: list[float]) -> dict:
     return out
 
 
+def turns(model, x: torch.Tensor, degrees: list[float], calibration: dict) -> dict:
+    from bevkit.render.camera import CameraRig, turn_views
+    rig = CameraRig.from_dict(calibration).scaled(x.shape[-1], x.shape[-2])
+    cams = [rig[c] for c in model.cfg.cameras]
+    u8 = (x * 255.0).round().to(torch.uint8).numpy()
+    out = {}
+    for deg in degrees:
+        v = torch.from_numpy(np.stack([turn_views(f, cams, deg) for f in u8])).float() / 255.0
+        out[f"{deg:+.1f}"] = mean_score(model, v)
+    return out
+
+
 def main(argv=None) -> dict:
     from bevkit.train.redlight import load
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -87,6 +104,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--stride", type=int, default=4, help="score every k-th red frame")
     ap.add_argument("--shifts", default="0,-0.03,-0.06,-0.09,-0.12",
                     help="crop-box x0 shifts, fractions of the image width")
+    ap.add_argument("--turns", default="",
+                    help="degrees to turn every view by (+ = left), comma-separated")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -98,6 +117,10 @@ def main(argv=None) -> dict:
            "grey": grey_variants(model, x)}
     if model.cfg.crops:
         out["box_shift"] = box_shifts(model, x, [float(s) for s in a.shifts.split(",")])
+    if a.turns:
+        from bevkit.data.dataset import read_meta
+        cal = read_meta(a.data)["cameras"]["calibration"]
+        out["turn_deg"] = turns(model, x, [float(t) for t in a.turns.split(",")], cal)
     print(json.dumps(out, indent=1 if a.json else None))
     return out
 

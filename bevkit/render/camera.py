@@ -153,6 +153,18 @@ class Camera:
         T_ego_from_world[:2, 3] = -T_ego_from_world[:2, :2] @ np.asarray(ego_xy, np.float64)
         return (self.T_cam_from_ego @ T_ego_from_world)[:3]
 
+    def turn_homography(self, delta_deg: float) -> np.ndarray:
+        """3x3 map from this camera's pixels to its pixels after the ego turned by
+        ``delta_deg`` (+ = left, counter-clockwise from above) about the vertical axis through
+        the camera: H = K R Rz(-delta) R^T K^-1, R = `R_cam_from_ego`. Exact for a rotation about
+        the camera centre; turning about the ego centre also moves the camera by at most
+        |x| * delta (2.3 cm per degree for the SPEC rig), which shifts a point at depth d by
+        f * that / d pixels (0.1 px at 28 m)."""
+        c, s = math.cos(math.radians(-delta_deg)), math.sin(math.radians(-delta_deg))
+        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R, K = self.R_cam_from_ego, self.K
+        return K @ R @ rz @ R.T @ np.linalg.inv(K)
+
     # records -----------------------------------------------------------------------------
     def scaled(self, width: int, height: int) -> "Camera":
         """The same camera at another resolution (same FOV)."""
@@ -219,6 +231,29 @@ class CameraRig:
     @classmethod
     def from_dict(cls, d: dict) -> "CameraRig":
         return cls(tuple(Camera.from_dict(c) for c in d["cameras"]))
+
+
+def turn_views(images: np.ndarray, cameras, delta_deg: float) -> np.ndarray:
+    """The views (N, 3, H, W) (or (N, H, W, 3)) uint8 of the cameras ``cameras`` (each at the
+    images' size) as they would look with the ego turned by ``delta_deg`` (+ = left): each image
+    warped by its `Camera.turn_homography` (bilinear), the strip the turn brings in from outside
+    the field of view filled by repeating the edge pixels. A data augmentation for the ego's
+    heading at a stop (`bevkit train redlight --turn-jitter`)."""
+    import cv2
+    images = np.asarray(images)
+    chw = images.shape[1] == 3 and images.shape[-1] != 3
+    out = np.empty_like(images)
+    for k, cam in enumerate(cameras):
+        img = images[k].transpose(1, 2, 0) if chw else images[k]
+        h, w = img.shape[:2]
+        if (cam.width, cam.height) != (w, h):
+            raise BevkitError(f"turn_views: camera '{cam.name}' is {cam.width}x{cam.height}, "
+                              f"its image {w}x{h}; scale the camera to the image first")
+        warped = cv2.warpPerspective(np.ascontiguousarray(img), cam.turn_homography(delta_deg),
+                                     (w, h), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        out[k] = warped.transpose(2, 0, 1) if chw else warped
+    return out
 
 
 def default_rig(width: int = 320, height: int = 160, fov_deg: float = 100.0, x: float = 1.3,

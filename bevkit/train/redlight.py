@@ -27,6 +27,17 @@ the box by 0.03 of its width under unchanged weights swung a stop's score betwee
 0.39). Validation and the closed loop cut the boxes where the config puts them. Choose the
 box so that every lamp stays inside it under the largest move, or the move flips labels.
 
+Turn jitter (``turn_jitter`` degrees, `bevkit train redlight --turn-jitter DEG`; default none):
+during training every camera image of a frame is warped as if the ego's heading were off by an
+angle drawn uniformly from [-DEG, DEG] (`bevkit.render.camera.turn_views`: the homography of a
+rotation about the vertical axis, exact up to the cameras' 1.3 m lever arm), the same angle for
+all of the frame's cameras. Unlike crop jitter, the whole scene moves together (road, markings,
+every lamp, the other camera), so a lamp keeps its place relative to the road that says whose
+light it is, and only its place in the image changes, as it does when a car stops a few degrees
+askew (session 12: a far-side stop missed whole, the ego turned 5.5 degrees, its lamp 15 px left
+of every training lamp). The label does not change: it depends on the ego's position, not its
+heading. The rig comes from the dataset's recorded calibration, scaled to the fed size.
+
 Shuffle buffer: the loop's `RowGroupShuffleSampler` serves each batch from one row group (a
 few seconds of one episode), so a batch's labels are nearly all 0 or all 1 and the red-light
 episodes arrive in bursts; on the cpu run that made the loss swing between 0.01 and 1.5 per
@@ -261,6 +272,8 @@ class RedLightTask(Task):
         self.apply_calibration = bool(options.get("apply_calibration"))
         self.hold_s = float(options.get("hold_s") or 0.0)
         self.crop_jitter = crop_jitter_of(options.get("crop_jitter"), self.cfg)
+        self.turn_jitter = turn_jitter_of(options.get("turn_jitter"))
+        self.turn_cameras = None                 # the rig at the fed size, from check_data
         if self.hold_s < 0:                       # refused before training, not at its end
             raise BevkitError(f"--hold-s must be >= 0 s (got {self.hold_s:g}); 0 is no hold")
         self.held_out: dict[str, list[int]] = {}     # dataset folder -> calibration episodes
@@ -271,9 +284,20 @@ class RedLightTask(Task):
         except (BevkitError, TypeError):
             return d
 
+    def init_config(self, d: dict) -> dict:
+        """``--init`` may start from a run whose crop boxes sit elsewhere (the same cameras
+        and count of crops, so the same views in the same order): a box's place and size only
+        choose the pixels that are resized to the model's input."""
+        return {**d, "crops": [c[0] for c in d.get("crops") or []]}
+
     def check_data(self, meta: dict) -> None:
         check_cameras(self.cfg.cameras, dataset_cameras(meta), "the red-light classifier",
                       "the dataset")
+        if self.turn_jitter and self.turn_cameras is None:
+            from bevkit.render.camera import CameraRig
+            rig = CameraRig.from_dict(meta["cameras"]["calibration"]).scaled(
+                *self.cfg.camera_size)
+            self.turn_cameras = [rig[c] for c in self.cfg.cameras]
         cols = [c.get("name") for c in meta.get("columns", [])]
         if cols and "red_light" not in cols:
             raise BevkitError("the dataset records no 'red_light' column")
@@ -336,6 +360,8 @@ class RedLightTask(Task):
     def augment(self, batch, rng):
         from bevkit.train.simplebev import photometric
         batch = self.buffer(batch, rng)
+        if self.turn_jitter:                     # each frame's views turned (module docstring)
+            batch = {**batch, "cameras": self.turned(batch["cameras"], rng)}
         imgs = photometric(batch["cameras"].float() / 255.0, rng)
         out = {**batch, "cameras": imgs}
         if any(self.crop_jitter):                # each frame's boxes moved (module docstring)
@@ -344,6 +370,18 @@ class RedLightTask(Task):
             out["crop_shift"] = torch.from_numpy(np.stack(
                 [rng.integers(-dx, dx + 1, shape), rng.integers(-dy, dy + 1, shape)], -1))
         return out
+
+    def turned(self, cameras: torch.Tensor, rng) -> torch.Tensor:
+        """(B, N, 3, H, W) uint8 views, each frame's turned by its own angle in
+        [-turn_jitter, turn_jitter] degrees."""
+        from bevkit.render.camera import turn_views
+        if self.turn_cameras is None:
+            raise BevkitError("turn jitter needs the dataset's camera calibration; the task "
+                              "reads it in check_data, which was not called")
+        x = cameras.numpy()
+        angles = rng.uniform(-self.turn_jitter, self.turn_jitter, len(x))
+        return torch.from_numpy(np.stack([turn_views(f, self.turn_cameras, a)
+                                          for f, a in zip(x, angles)]))
 
     def forward(self, model, batch):
         x = batch["cameras"]                     # (B, N, 3, H, W), the config's cameras
@@ -432,6 +470,20 @@ def crop_jitter_of(value, cfg: rl.RedLightConfig) -> tuple[int, int]:
     return (dx, dy)
 
 
+def turn_jitter_of(value) -> float:
+    """``turn_jitter`` degrees, checked: a finite number in [0, 30]."""
+    if value is None:
+        return 0.0
+    try:
+        deg = float(value)
+    except (TypeError, ValueError):
+        deg = float("nan")
+    if not 0.0 <= deg <= 30.0:
+        raise BevkitError(f"--turn-jitter must be a number of degrees in [0, 30] (e.g. 6), got "
+                          f"{value!r}")
+    return deg
+
+
 def recorded_choices(out) -> dict:
     """The cameras and calibration episodes a red-light run folder's ``train.json`` records
     ({} for a new folder); runs from before these options were front-only and calibrated on
@@ -453,17 +505,18 @@ def recorded_choices(out) -> dict:
             "calib_episodes": int(opts.get("calib_episodes") or 0),
             "apply_calibration": bool(opts.get("apply_calibration")),
             "hold_s": float(opts.get("hold_s") or 0.0),
-            "crop_jitter": list(opts.get("crop_jitter") or [0, 0])}
+            "crop_jitter": list(opts.get("crop_jitter") or [0, 0]),
+            "turn_jitter": float(opts.get("turn_jitter") or 0.0)}
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
                     cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
-                    hold_s=None, crop_jitter=None, out=None, **changes):
+                    hold_s=None, crop_jitter=None, turn_jitter=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder, or a list of them) lets the task count the train split's
     positives.
-    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s`` and
-    ``crop_jitter`` default to what the run folder ``out`` records when it holds a run (so a
+    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s``,
+    ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it holds a run (so a
     resume keeps them), else to the preset's (the calibrated threshold is not applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
@@ -483,6 +536,8 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
         hold_s = rec.get("hold_s", 0.0)
     if crop_jitter is None:
         crop_jitter = rec.get("crop_jitter", CROP_JITTER[preset])
+    if turn_jitter is None:
+        turn_jitter = rec.get("turn_jitter", 0.0)
     opts = {"data": None if data is None else (
                 str(data) if isinstance(data, (str, Path)) else [str(d) for d in data]),
             "model": model,
@@ -490,13 +545,14 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
             "shuffle_buffer": int(SHUFFLE_BUFFER[preset] if shuffle_buffer is None
                                   else shuffle_buffer),
             "calib_episodes": int(calib_episodes), "apply_calibration": bool(apply_calibration),
-            "hold_s": float(hold_s), "crop_jitter": list(crop_jitter)}
+            "hold_s": float(hold_s), "crop_jitter": list(crop_jitter),
+            "turn_jitter": turn_jitter_of(turn_jitter)}
     cfg = replace(PRESETS[preset], options=opts,
                   **{k: v for k, v in changes.items() if v is not None})
     return RedLightTask(preset, opts), cfg
 
 
 __all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
-           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "train_balance", "calibration_episodes", "check_cameras",
+           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "turn_jitter_of", "train_balance", "calibration_episodes", "check_cameras",
            "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
            "task_and_config", "threshold_of", "hold_of"]

@@ -168,6 +168,11 @@ class Task(abc.ABC):
         started before a new field resumes."""
         return d
 
+    def init_config(self, d: dict) -> dict:
+        """The part of a model config that ``--init`` weights must match: all of it by
+        default; a task drops fields that place the input but leave the weights' meaning."""
+        return d
+
     @abc.abstractmethod
     def model_spec(self, model, meta: dict) -> dict:
         """(abstract)"""
@@ -710,8 +715,8 @@ def init_weights(model, init, task: Task, model_config: dict) -> None:
     """Load the best weights of the run folder ``init`` into a new run's ``model``; refused
     clearly when that run is of another task or model config."""
     folder, rec = read_record(init, task.name)
-    was = task.canonical_model_config(rec.get("model_config") or {})
-    want = json.loads(json.dumps(model_config))      # as a record holds it (lists, not tuples)
+    was = task.init_config(task.canonical_model_config(rec.get("model_config") or {}))
+    want = task.init_config(json.loads(json.dumps(model_config)))   # lists, not tuples
     if was != want:
         diff = sorted(k for k in set(was) | set(want) if was.get(k) != want.get(k))
         raise BevkitError(f"--init {init}: its model config differs from this run's in {diff}; "
