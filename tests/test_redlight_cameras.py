@@ -734,6 +734,12 @@ def test_ablate_tool_scores_grey_inputs_and_moved_boxes_with_the_same_weights():
                                                         crops=())).eval()
     g = tool.grey_variants(right_only, x[:, 1:])
     assert set(g) == {"as_recorded", "right_camera_grey"}
+    # turns: 0 degrees is the recording (bytes round-trip exactly), a turn is another view
+    from bevkit.render.camera import default_rig
+    x8 = torch.round(x * 255.0) / 255.0
+    turned = tool.turns(model, x8, [0.0, 5.5], default_rig().to_dict())
+    assert turned["+0.0"] == tool.mean_score(model, x8)
+    assert turned["+5.5"] != turned["+0.0"]
 
 
 def test_init_starts_a_run_from_another_runs_weights_and_refuses_another_model(data, run2,
