@@ -516,8 +516,9 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
     ``data`` (the dataset folder, or a list of them) lets the task count the train split's
     positives.
     ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s``,
-    ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it holds a run (so a
-    resume keeps them), else to the preset's (the calibrated threshold is not applied)."""
+    ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it
+    holds a run (so a resume keeps them), else to the preset's (the calibrated threshold is not
+    applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     rec = recorded_choices(out)
@@ -553,6 +554,7 @@ def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle
 
 
 __all__ = ["RedLightTask", "ShuffleBuffer", "SHUFFLE_BUFFER", "PRESETS", "CALIB_EPISODES",
-           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "turn_jitter_of", "train_balance", "calibration_episodes", "check_cameras",
+           "CALIB_STRIDE", "CROP_JITTER", "class_balance", "train_balance",
+           "calibration_episodes", "check_cameras", "turn_jitter_of",
            "dataset_cameras", "expected_spec", "load", "recorded_choices", "score",
            "task_and_config", "threshold_of", "hold_of"]
