@@ -203,7 +203,7 @@ def _pos_weight(items) -> dict:
 def cmd_train_supervised(args) -> int:
     """`bevkit train simplebev|route|redlight`: the shared supervised loop of bevkit.train."""
     import importlib
-    from bevkit.train.supervised import train
+    from bevkit.train.supervised import recorded_keep, train
     _out_folder(args.out)
     device = _device(args.device)
     module = importlib.import_module(f"bevkit.train.{args.train_command}")
@@ -225,7 +225,7 @@ def cmd_train_supervised(args) -> int:
     task, cfg = module.task_and_config(
         args.preset, **opts, max_steps=args.steps, max_minutes=args.minutes,
         batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
-        init=args.init,
+        init=args.init, keep=args.keep or recorded_keep(args.out),
         num_workers=args.workers)
     summary = train(task, cfg, data, args.out, progress=not args.quiet, device=device)
     from bevkit.train.supervised import is_main
@@ -486,6 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--init", metavar="RUN",
                        help="start from the best weights of RUN, a run of the same model "
                             "(fine-tuning; a resume keeps its own weights)")
+        p.add_argument("--keep", choices=["best", "last"],
+                       help="which weights best.pt holds: the best validation step's (default) "
+                            "or the last one's, the final weights of a finished run (a resume "
+                            "keeps the run's choice)")
         p.add_argument("--threads", type=_positive(int), help="torch CPU threads")
         p.add_argument("--workers", type=_non_negative(int), help="DataLoader worker processes")
         p.add_argument("--seed", type=int)

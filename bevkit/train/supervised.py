@@ -9,7 +9,10 @@ augments, computes the loss and accumulates the validation metric; the loop does
   than planned the schedule still warms up and anneals completely within the wall budget
   (training stops at the budget with a cooled-down model, not mid-cycle at a high rate);
 - validation every ``val_every`` steps on a fixed, evenly spaced subset of the val split
-  (``val_frames``); the best checkpoint by the task's metric (mIoU, route IoU, F1) is kept;
+  (``val_frames``); the best checkpoint by the task's metric (mIoU, route IoU, F1) is kept
+  (``keep="best"``), or with ``keep="last"`` the weights of the latest validation, so that a
+  finished run keeps its final weights: a small val subset that swings between checks is a
+  noisy judge, and a rule fixed before the run is an honest one (`bevkit train ... --keep last`);
 - batches: `RowGroupShuffleSampler` with ``shuffle_window`` = 32 shuffles the frames of 32
   random row groups together (a row group is ~6 s of one episode), so a batch mixes places,
   towns and weathers while each group is still read once (the reader caches the window);
@@ -27,7 +30,8 @@ augments, computes the loss and accumulates the validation metric; the loop does
 Run folder (``--out``)::
 
     train.json      the run: task, resolved task config, model config, dataset fingerprint, seed
-    best.pt         weights of the best validation step (``torch.load(weights_only=True)``)
+    best.pt         the kept weights: of the best validation step, or of the last one with
+                    ``keep="last"`` (``torch.load(weights_only=True)``)
     best.json       its record: task, model config, model spec, metric, step, dataset fingerprint
     last.pt         resume state (weights_only-loadable)
     curve.csv/png   training loss and validation metric against step
@@ -73,6 +77,7 @@ class TrainConfig:
     max_minutes: float = 0.0          # wall budget across resumes; 0 = none
     val_every: int = 250
     val_frames: int = 300             # evenly spaced val frames used during training
+    keep: str = "best"                # best.pt: the best val step's weights, or the "last" one's
     augment: bool = True
     shuffle_window: int = 32          # row groups whose frames are shuffled together
     num_workers: int = 0
@@ -449,6 +454,8 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         raise BevkitError(f"unknown optimizer '{cfg.optimizer}' (adamw or adam)")
     if cfg.schedule not in ("onecycle", "constant"):
         raise BevkitError(f"unknown schedule '{cfg.schedule}' (onecycle or constant)")
+    if cfg.keep not in KEEP:
+        raise BevkitError(f"unknown keep '{cfg.keep}' ({' or '.join(KEEP)})")
 
     run = {"task": task.name, "preset": cfg.preset, "train": cfg.to_dict(),
            "model_config": task.model_config(model),
@@ -458,7 +465,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
            "batch": {"per_process": cfg.batch_size, "processes": world,
                      "global": cfg.batch_size * world}}
     state = {"step": 0, "epoch": 0, "epoch_pos": 0, "elapsed_s": 0.0, "best": -math.inf,
-             "best_step": -1, "curve": [], "vals": [], "resumes": 0}
+             "best_step": -1, "kept_step": -1, "curve": [], "vals": [], "resumes": 0}
     out.mkdir(parents=True, exist_ok=True)
     claim(out)      # one trainer per run folder (bevkit.train.runlock)
     last = out / "last.pt"
@@ -477,6 +484,10 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
                 raise BevkitError(
                     f"{out} holds a {prev.get('task')} run with a different '{key}' "
                     f"({prev.get(key)!r}); resume it with the same settings or choose another --out")
+        was = prev.get("train", {}).get("keep", "best")
+        if was != cfg.keep:
+            raise BevkitError(f"{out} holds a run that keeps its {was} weights, not its "
+                              f"{cfg.keep}; resume it with --keep {was} or choose another --out")
         # the global batch and the frames of each rank follow from the number of processes
         was = prev.get("batch", {}).get("processes", 1)
         if was != world:
@@ -519,10 +530,14 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         res = run_validation(task, model, val_ds, val_idx, cfg.batch_size, device)
         res = {"step": state["step"], **res}
         state["vals"].append(res)
-        if res[task.metric] > state["best"]:
+        better = res[task.metric] > state["best"]
+        if better:
             state["best"], state["best_step"] = float(res[task.metric]), state["step"]
+        if better or cfg.keep == "last":
+            state["kept_step"] = state["step"]
             save_best(out, model, {**run, "model_spec": task.model_spec(model, meta),
-                                   "step": state["step"], "metric": task.metric,
+                                   "step": state["step"], "keep": cfg.keep,
+                                   "metric": task.metric,
                                    "value": float(res[task.metric]), "val": res,
                                    "val_frames": len(val_idx), "git_revision": git_revision()})
         return res
@@ -597,9 +612,23 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     return from_main({
         "out": str(out), "task": task.name, "step": state["step"], "stopped": stopped,
         "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
+        "keep": cfg.keep, "kept_step": state["kept_step"],
         "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
         "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds)),
         "processes": world})
+
+
+KEEP = ("best", "last")     # TrainConfig.keep: which validated weights best.pt holds
+
+
+def recorded_keep(out) -> str | None:
+    """The ``keep`` choice that the run folder ``out`` records (None for a new folder), so that
+    a resume without ``--keep`` keeps the run's."""
+    p = Path(out) / "train.json"
+    try:
+        return (json.loads(p.read_text()).get("train") or {}).get("keep", "best")
+    except (OSError, ValueError, AttributeError):
+        return None          # no run there, or one the loop refuses with the reason
 
 
 def one_cycle(progress: float, peak: float, pct_start: float = 0.1, div: float = 25.0,
@@ -741,4 +770,4 @@ __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read
            "load_state", "load_weights", "init_weights", "write_outputs", "dataset_fingerprint",
            "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main",
            "setup_distributed", "wrap_ddp", "agree", "mean_over_ranks", "from_main",
-           "augment_rng"]
+           "augment_rng", "KEEP", "recorded_keep"]
