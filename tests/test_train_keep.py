@@ -52,10 +52,10 @@ def test_keep_best_keeps_the_best_validation_and_another_choice_on_resume_is_ref
         two_town_tiny_dataset, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(_argv(two_town_tiny_dataset, out)) == 0          # keep defaults to best
-    capsys.readouterr()
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     state = torch.load(out / "last.pt", weights_only=True)["state"]
     rec = json.loads((out / "best.json").read_text())
-    assert rec["keep"] == "best" and rec["step"] == state["best_step"] == state["kept_step"]
+    assert rec["keep"] == "best" and rec["step"] == state["best_step"] == summary["kept_step"]
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     argv = _argv(two_town_tiny_dataset, out, "--keep", "last")
     argv[argv.index("--steps") + 1] = str(STEPS + 10)

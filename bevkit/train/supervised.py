@@ -465,7 +465,7 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
            "batch": {"per_process": cfg.batch_size, "processes": world,
                      "global": cfg.batch_size * world}}
     state = {"step": 0, "epoch": 0, "epoch_pos": 0, "elapsed_s": 0.0, "best": -math.inf,
-             "best_step": -1, "kept_step": -1, "curve": [], "vals": [], "resumes": 0}
+             "best_step": -1, "curve": [], "vals": [], "resumes": 0}
     out.mkdir(parents=True, exist_ok=True)
     claim(out)      # one trainer per run folder (bevkit.train.runlock)
     last = out / "last.pt"
@@ -534,7 +534,6 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
         if better:
             state["best"], state["best_step"] = float(res[task.metric]), state["step"]
         if better or cfg.keep == "last":
-            state["kept_step"] = state["step"]
             save_best(out, model, {**run, "model_spec": task.model_spec(model, meta),
                                    "step": state["step"], "keep": cfg.keep,
                                    "metric": task.metric,
@@ -612,13 +611,20 @@ def train(task: Task, cfg: TrainConfig, data: str | Path, out: str | Path,
     return from_main({
         "out": str(out), "task": task.name, "step": state["step"], "stopped": stopped,
         "best": state["best"], "best_step": state["best_step"], "metric": task.metric,
-        "keep": cfg.keep, "kept_step": state["kept_step"],
+        "keep": cfg.keep, "kept_step": kept_step(state, cfg.keep),
         "elapsed_s": state["elapsed_s"], "samples_per_s": samples_here / max(wall, 1e-9),
         "epochs": state["epoch"] + state["epoch_pos"] / max(1, len(train_ds)),
         "processes": world})
 
 
 KEEP = ("best", "last")     # TrainConfig.keep: which validated weights best.pt holds
+
+
+def kept_step(state: dict, keep: str) -> int:
+    """The step whose weights best.pt holds (-1 before the first validation)."""
+    if keep == "last":
+        return state["vals"][-1]["step"] if state["vals"] else -1
+    return state["best_step"]
 
 
 def recorded_keep(out) -> str | None:
@@ -770,4 +776,4 @@ __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read
            "load_state", "load_weights", "init_weights", "write_outputs", "dataset_fingerprint",
            "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main",
            "setup_distributed", "wrap_ddp", "agree", "mean_over_ranks", "from_main",
-           "augment_rng", "KEEP", "recorded_keep"]
+           "augment_rng", "KEEP", "kept_step", "recorded_keep"]
