@@ -214,7 +214,7 @@ def cmd_train_supervised(args) -> int:
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
     elif args.train_command == "redlight":
         opts = {"data": data,           # to count the train split's positives
-                "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
+                "backbone": args.backbone, "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "hold_s": args.hold_s, "crop_jitter": _crop_jitter(args.crop_jitter),
@@ -452,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--ego-shift-p", type=_non_negative(float), metavar="P",
                            help="share of the training samples shifted (default 0.5)")
         if name == "redlight":
+            p.add_argument("--backbone", metavar="TIMM_NAME",
+                           help="the timm backbone (default: the preset's; cpu resnet18; a "
+                                "resume keeps the run's)")
             p.add_argument("--cameras", metavar="CAM,CAM",
                            help="dataset cameras to read (default: the preset's; cpu "
                                 "cam_front,cam_right, paper cam_front; a resume keeps the run's)")

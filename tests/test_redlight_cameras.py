@@ -314,10 +314,15 @@ def test_eval_reports_the_decision_held_over_each_episode(held_run, data, tmp_pa
 # -------------------------------------------------------------------------------------------------
 # older front-only checkpoints, resume, refusals
 # -------------------------------------------------------------------------------------------------
-def test_committed_two_camera_checkpoint_loads_and_evaluates(data, tmp_path, capsys):
-    ckpt = REPO / "checkpoints" / "redlight-cpu"
+@pytest.mark.parametrize("name,backbone", [("redlight-cpu", "resnet18"),
+                                           ("redlight-cpu-s25", "resnet10t")])
+def test_committed_two_camera_checkpoint_loads_and_evaluates(name, backbone, data, tmp_path,
+                                                             capsys):
+    """The adopted checkpoint and session 25's single-run candidate (resnet10t) load, score a
+    dataset and build the closed loop's perception with their recorded decision rule."""
+    ckpt = REPO / "checkpoints" / name
     model, rec = T.load(ckpt)
-    assert model.cfg.cameras == ("cam_front", "cam_right")
+    assert model.cfg.cameras == ("cam_front", "cam_right") and model.cfg.backbone == backbone
     threshold = rec["calibration"]["threshold"]
     assert 0.0 < threshold < 1.0
     capsys.readouterr()
@@ -786,3 +791,31 @@ def test_init_may_move_a_crop_box_but_not_change_the_views(data, tmp_path):
         with pytest.raises(BevkitError, match=r"model config differs from this run's in "
                                               r"\['crops'\]"):
             init_weights(m, src, other, other.model_config(m))
+
+
+def test_a_backbone_run_records_its_backbone_resumes_with_it_and_bad_names_are_refused(
+        data, tmp_path, capsys):
+    """--backbone picks the timm model (regnetx_002's classifier is nested, ``head.fc``: the
+    views' widened head must replace it there); train.json and the checkpoint's spec record it,
+    a resume without --backbone keeps it (not the preset's), and an unknown name is refused
+    before anything is trained."""
+    out = tmp_path / "r10t"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 2, "--calib-episodes", 0, "--backbone", "regnetx_002")
+    run = json.loads((out / "train.json").read_text())
+    assert run["model_config"]["backbone"] == "regnetx_002"
+    assert rl.preset_config("tiny").backbone != "regnetx_002"
+    task, _ = T.task_and_config("tiny", out=out)
+    assert task.cfg.backbone == "regnetx_002"
+    _cli("train", "redlight", "--data", data, "--preset", "tiny", "--out", out, "--quiet",
+         "--threads", 1, "--steps", 3)                      # resumed, no --backbone
+    model, rec = T.load(out)
+    assert model.cfg.backbone == rec["model_spec"]["backbone"] == "regnetx_002"
+    assert model.net.head.fc.in_features == model.cfg.n_views * model.net.num_features
+    capsys.readouterr()
+    bad = tmp_path / "bad"
+    assert main(["train", "redlight", "--data", str(data), "--preset", "tiny", "--out",
+                 str(bad), "--quiet", "--backbone", "resnet_nope"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown timm backbone 'resnet_nope'" in err and "timm.list_models()" in err
+    assert not (bad / "best.pt").exists() and not (bad / "last.pt").exists()

@@ -231,11 +231,20 @@ def preset_config(preset: str = "cpu", **overrides) -> RedLightConfig:
 # -------------------------------------------------------------------------------------------------
 # the model
 # -------------------------------------------------------------------------------------------------
+def check_backbone(name: str) -> str:
+    """``name`` if timm knows the model, else a clear error."""
+    import timm
+
+    if name not in timm.list_models():
+        raise BevkitError(f"unknown timm backbone '{name}' (a name of timm.list_models(), "
+                          "e.g. resnet18, resnet10t, efficientnet_b0)")
+    return name
+
+
 def _make_backbone(cfg: RedLightConfig) -> nn.Module:
     import timm
 
-    if cfg.backbone not in timm.list_models():
-        raise BevkitError(f"unknown timm backbone '{cfg.backbone}'")
+    check_backbone(cfg.backbone)
     kw = dict(num_classes=1, drop_rate=cfg.drop_rate)
     if cfg.pretrained is None:
         return timm.create_model(cfg.backbone, pretrained=False, **kw)
@@ -256,8 +265,12 @@ class RedLightClassifier(nn.Module):
         self.net = _make_backbone(cfg)
         if cfg.n_views > 1:            # the head reads the views' features side by side
             head = self.net.get_classifier()
-            setattr(self.net, self.net.pretrained_cfg["classifier"],
-                    nn.Linear(cfg.n_views * head.in_features, 1))
+            # the classifier's path may be nested (regnet: "head.fc")
+            *path, name = self.net.pretrained_cfg["classifier"].split(".")
+            parent = self.net
+            for part in path:
+                parent = getattr(parent, part)
+            setattr(parent, name, nn.Linear(cfg.n_views * head.in_features, 1))
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
@@ -487,7 +500,8 @@ def check_compatible(spec: dict, expected: dict, who: str = "red-light checkpoin
     check_spec(spec, expected, who)
 
 
-__all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build", "loss",
+__all__ = ["RedLightConfig", "RedLightClassifier", "PRESETS", "preset_config", "build",
+           "check_backbone", "loss",
            "metrics", "best_threshold", "n_params", "model_spec", "spec_cameras",
            "check_compatible", "DEFAULT_POS_WEIGHT", "FRONT_RIGHT", "FAR_LIGHT_CROP",
            "FAR_LIGHT_CROP_1TO1", "crop_pixels", "shifted_box", "hold_steps",

@@ -485,9 +485,9 @@ def turn_jitter_of(value) -> float:
 
 
 def recorded_choices(out) -> dict:
-    """The cameras and calibration episodes a red-light run folder's ``train.json`` records
-    ({} for a new folder); runs from before these options were front-only and calibrated on
-    their training frames."""
+    """The backbone, cameras, crops and training options a red-light run folder's
+    ``train.json`` records ({} for a new folder); runs from before these options were
+    front-only and calibrated on their training frames."""
     import json
     p = Path(out) / "train.json" if out is not None else None
     if p is None or not p.is_file():
@@ -500,7 +500,8 @@ def recorded_choices(out) -> dict:
         return {}
     opts = (run.get("train") or {}).get("options") or {}
     mc = run.get("model_config") or {}
-    return {"cameras": list(mc.get("cameras") or ["cam_front"]),
+    return {"backbone": mc.get("backbone"),
+            "cameras": list(mc.get("cameras") or ["cam_front"]),
             "crops": mc.get("crops") or [],
             "calib_episodes": int(opts.get("calib_episodes") or 0),
             "apply_calibration": bool(opts.get("apply_calibration")),
@@ -510,19 +511,22 @@ def recorded_choices(out) -> dict:
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
-                    cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
+                    backbone=None, cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
                     hold_s=None, crop_jitter=None, turn_jitter=None, out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder, or a list of them) lets the task count the train split's
     positives.
-    ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``, ``hold_s``,
-    ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it
+    ``backbone``, ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``,
+    ``hold_s``, ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it
     holds a run (so a resume keeps them), else to the preset's (the calibrated threshold is not
     applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     rec = recorded_choices(out)
     model = dict(model or {})
+    backbone = backbone if backbone is not None else rec.get("backbone")
+    if backbone is not None:
+        model["backbone"] = rl.check_backbone(str(backbone))
     cameras = cameras if cameras is not None else rec.get("cameras")
     if cameras is not None:
         model["cameras"] = list(cameras)
