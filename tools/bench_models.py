@@ -2,6 +2,7 @@
 
     python tools/bench_models.py [--json] [--presets cpu,paper] [--device cpu|cuda]
                                  [--threads 1] [--train-batch N] [--budget-s 10]
+                                 [--redlight-backbones resnet10t,...]
 
 For each preset and each of the three perception models - SimpleBEV (4 classes: road, lane,
 vehicle, pedestrian; three cameras), the route transformer and the red-light classifier - with
@@ -11,7 +12,8 @@ random weights (nothing is downloaded) and random inputs of the model's own inpu
 - infer_ms: inference time per frame, batch 1, ``model.eval()`` under ``torch.no_grad()``,
   median over ``infer_reps`` calls after ``infer_warmup`` warm-up calls. One SimpleBEV frame is
   the three cameras; one route frame is the two masks plus five waypoints; one red-light frame
-  is the front camera.
+  is the preset config's cameras (cpu: front and right at the recorded size, the far-side crop
+  cut from the front).
 - train_samples_per_s: ``model.train()``, one AdamW step (zero_grad, forward, the model's own
   ``loss``, backward, ``optimizer.step``) at batch ``train_batch``; samples/s = batch / median
   step time over ``train_steps`` steps after ``train_warmup`` warm-up steps (the first step
@@ -25,6 +27,10 @@ random weights (nothing is downloaded) and random inputs of the model's own inpu
   first calls (kernel caches, allocator arenas: about 15 MB for the tiny models). On CUDA it
   is ``torch.cuda.max_memory_allocated`` minus the memory allocated at the baseline (the peak
   counter is reset there).
+
+``--redlight-backbones A,B`` adds a row ``redlight:A`` per timm backbone: the preset's red-light
+classifier with only its backbone changed (`bevkit train redlight --backbone`), beside the
+preset's own in the same run.
 
 Repeat counts adapt to the time each call takes: after the warm-up, a loop runs at most
 ``--infer-reps`` / ``--train-steps`` iterations, fewer when they would exceed ``--budget-s``
@@ -134,10 +140,11 @@ def _setup(model_name: str, preset: str, batch: int, device):
         summary = {"bev_px": S, "token_grid": cfg.token_grid, "width": cfg.width,
                    "heads": cfg.heads, "layers": cfg.layers, "cross_layers": cfg.cross_layers,
                    "ff_mult": cfg.ff_mult}
-    elif model_name == "redlight":
+    elif model_name.split(":")[0] == "redlight":      # "redlight:NAME": another backbone
         from bevkit.models import redlight as m
 
-        model = m.build(preset)
+        backbone = model_name.partition(":")[2]
+        model = m.build(preset, **({"backbone": backbone} if backbone else {}))
         cfg = model.cfg
         w, h = cfg.camera_size            # the recorded size when the model cuts crops
         images = torch.rand(batch, cfg.n_cameras, 3, h, w, generator=g)
@@ -254,7 +261,7 @@ def _run_worker(spec: dict, threads: int) -> dict:
 # -------------------------------------------------------------------------------------------------
 def bench_models(presets=DEFAULT_PRESETS, device: str = "cpu", threads: int = 1,
                  train_batch: int | None = None, infer_reps: int = 20, train_steps: int = 5,
-                 budget_s: float = 10.0, log=None) -> dict:
+                 budget_s: float = 10.0, log=None, redlight_backbones=()) -> dict:
     load0 = os.getloadavg()
     t_start = time.perf_counter()
     out: dict = {}
@@ -262,7 +269,7 @@ def bench_models(presets=DEFAULT_PRESETS, device: str = "cpu", threads: int = 1,
     for preset in presets:
         tb = train_batch if train_batch is not None else (2 if preset == "paper" else 4)
         out[preset] = {}
-        for name in MODELS:
+        for name in MODELS + tuple(f"redlight:{b}" for b in redlight_backbones):
             rows = {}
             for kind, batch, reps in (("infer", 1, infer_reps), ("train", tb, train_steps)):
                 if log:
@@ -368,6 +375,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--train-steps", type=int, default=5, help="most timed training steps")
     ap.add_argument("--budget-s", type=float, default=10.0,
                     help="seconds per timed loop before the repeat count is cut (min 2)")
+    ap.add_argument("--redlight-backbones", default="", metavar="NAME,...",
+                    help="also time the red-light classifier with these timm backbones")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._worker:
@@ -377,7 +386,8 @@ def main(argv=None) -> dict:
     presets = [p.strip() for p in a.presets.split(",") if p.strip()]
     res = bench_models(presets, a.device, a.threads, a.train_batch, a.infer_reps,
                        a.train_steps, a.budget_s,
-                       log=lambda s: print(s, file=sys.stderr, flush=True))
+                       log=lambda s: print(s, file=sys.stderr, flush=True),
+                       redlight_backbones=[b for b in a.redlight_backbones.split(",") if b])
     print(json.dumps(res, indent=1) if a.json else format_table(res))
     return res
 
