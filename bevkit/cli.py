@@ -214,7 +214,8 @@ def cmd_train_supervised(args) -> int:
         opts = {"classes": _classes(args.classes), "pos_weight": _pos_weight(args.pos_weight)}
     elif args.train_command == "redlight":
         opts = {"data": data,           # to count the train split's positives
-                "backbone": args.backbone, "cameras": _cameras(args.cameras), "crops": _crops(args.crop),
+                "backbone": args.backbone, "cameras": _cameras(args.cameras),
+                "crops": _crops(args.crop),
                 "calib_episodes": args.calib_episodes,
                 "apply_calibration": True if args.apply_calibrated_threshold else None,
                 "hold_s": args.hold_s, "crop_jitter": _crop_jitter(args.crop_jitter),

@@ -6,7 +6,7 @@ the thesis' input; ``cpu`` and ``tiny``: ``cam_front`` and ``cam_right``; ``bevk
 (``image_width x image_height`` of the preset's `RedLightConfig`: 320x160 in ``paper``, 160x80 in
 ``cpu``, 64x32 in ``tiny``), or delivered at the recorded 320x160 when the config cuts crops
 (the cpu preset since session 8, `redlight.FAR_LIGHT_CROP`; the model resizes the whole views
-itself). A resumed run keeps the cameras, crops (and the calibration episodes) its
+itself). A resumed run keeps the backbone, cameras, crops (and the calibration episodes) its
 ``train.json`` records, so an older front-only run resumes as front-only. Label: the recorded
 ``red_light`` flag, "the ego is inside the stop zone of a red light on a lane it travels along"
 (the simulator's rule, `bevkit.sim.infractions.InfractionMonitor.affected_by_red`).
@@ -511,15 +511,16 @@ def recorded_choices(out) -> dict:
 
 
 def task_and_config(preset: str, data=None, pos_weight=None, model=None, shuffle_buffer=None,
-                    backbone=None, cameras=None, crops=None, calib_episodes=None, apply_calibration=None,
-                    hold_s=None, crop_jitter=None, turn_jitter=None, out=None, **changes):
+                    backbone=None, cameras=None, crops=None, calib_episodes=None,
+                    apply_calibration=None, hold_s=None, crop_jitter=None, turn_jitter=None,
+                    out=None, **changes):
     """(RedLightTask, TrainConfig) of a preset; ``changes`` with value None are ignored.
     ``data`` (the dataset folder, or a list of them) lets the task count the train split's
     positives.
     ``backbone``, ``cameras``, ``crops``, ``calib_episodes``, ``apply_calibration``,
-    ``hold_s``, ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out`` records when it
-    holds a run (so a resume keeps them), else to the preset's (the calibrated threshold is not
-    applied)."""
+    ``hold_s``, ``crop_jitter`` and ``turn_jitter`` default to what the run folder ``out``
+    records when it holds a run (so a resume keeps them), else to the preset's (the calibrated
+    threshold is not applied)."""
     if preset not in PRESETS:
         raise BevkitError(f"unknown preset '{preset}'; choose one of {sorted(PRESETS)}")
     rec = recorded_choices(out)
