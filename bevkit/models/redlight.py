@@ -266,11 +266,9 @@ class RedLightClassifier(nn.Module):
         if cfg.n_views > 1:            # the head reads the views' features side by side
             head = self.net.get_classifier()
             # the classifier's path may be nested (regnet: "head.fc")
-            *path, name = self.net.pretrained_cfg["classifier"].split(".")
-            parent = self.net
-            for part in path:
-                parent = getattr(parent, part)
-            setattr(parent, name, nn.Linear(cfg.n_views * head.in_features, 1))
+            parent, _, name = self.net.pretrained_cfg["classifier"].rpartition(".")
+            setattr(self.net.get_submodule(parent), name,
+                    nn.Linear(cfg.n_views * head.in_features, 1))
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1),
