@@ -533,7 +533,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = ev.add_parser("drive", help="closed-loop DS/RC/IS of a frozen agent on a suite")
     p.add_argument("--agent", required=True, help="a shipped agent name, an agent folder, or "
                    "'autopilot' (the privileged expert, as a reference)")
-    p.add_argument("--suite", default="endless-cpu", help="endless|routes[-cpu|-tiny]")
+    p.add_argument("--suite", default="endless-cpu", help="endless|routes[-cpu|-cpu-x3|-tiny]")
     p.add_argument("--obs", help="observation pipeline (default: the agent's own)")
     p.add_argument("--workers", type=_positive(int), default=1, help="parallel processes")
     _add_backend_args(p)

@@ -58,6 +58,11 @@ def test_suites_are_fixed_and_versioned():
     assert all(e["duration_s"] == 180.0 for e in eps)
     assert eps == suite_episodes("endless-cpu")                  # same list every time
     assert suite_hash("endless-cpu") == suite_hash("endless-cpu")
+    wide = suite_episodes("endless-cpu-x3")                      # endless-cpu's, then more seeds
+    assert len(wide) == 36 and len({e["seed"] for e in wide}) == 36
+    assert [(e["town"], e["seed"]) for e in eps] == [
+        (e["town"], e["seed"]) for e in wide if e["seed"] % 1000 < 2]
+    assert suite_hash("endless-cpu-x3") != suite_hash("endless-cpu")
     assert all(e["route_mode"] == "route" for e in suite_episodes("routes-tiny"))
     assert suite_episodes("endless")[0]["duration_s"] == 1200.0
     with pytest.raises(BevkitError, match="unknown suite"):

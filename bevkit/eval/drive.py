@@ -12,6 +12,9 @@ the weather is fixed per town (`TOWN_WEATHER`; it does not change the BEV, only 
 - ``endless``: 6 towns x 4 seeds, endless routes, 1200 s each (the thesis' setting).
   RC = metres completed / (duration x `NOMINAL_SPEED_MPS` = 4 m/s), so RC can exceed 1.
 - ``endless-cpu``: 6 towns x 2 seeds, 180 s; ``endless-tiny``: 2 episodes, 20 s.
+- ``endless-cpu-x3``: 6 towns x 6 seeds, 180 s, so three times endless-cpu's episodes (its
+  first two seeds per town are endless-cpu's): one agent's DS on 12 episodes has a standard
+  error of about 0.1, too coarse to tell recipes apart; this one is for a tighter estimate.
 - ``routes``: 6 towns x 4 seeds, leaderboard-style start to goal, 500-1500 m, time limit
   length / 2 m/s + 60 s; RC = completed / route length (<= 1).
 - ``routes-cpu``: 6 towns x 2 seeds, 200-400 m; ``routes-tiny``: 2 episodes, 60-100 m.
@@ -62,6 +65,7 @@ ROUTE_SLACK_S = 60.0
 _SIZES = {  # name: (towns, seeds per town, endless duration s, route length range m)
     "": (TOWNS, 4, 1200.0, (500.0, 1500.0)),
     "-cpu": (TOWNS, 2, 180.0, (200.0, 400.0)),
+    "-cpu-x3": (TOWNS, 6, 180.0, (200.0, 400.0)),
     "-tiny": (("Town01", "Town02"), 1, 20.0, (60.0, 100.0)),
 }
 SUITES = tuple(f"{k}{s}" for k in ("endless", "routes") for s in _SIZES)
