@@ -71,7 +71,7 @@ def test_suites_are_fixed_and_versioned():
 
 def test_drive_harness_on_a_tiny_suite(tmp_path):
     from bevkit.agents import save_agent
-    from bevkit.eval.drive import evaluate
+    from bevkit.eval.drive import code_hash, evaluate
     from bevkit.models.roach_policy import RoachPolicy
     save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",
                                                          "preset": "tiny", "seed": 0})
@@ -82,6 +82,8 @@ def test_drive_harness_on_a_tiny_suite(tmp_path):
     assert e["DS"] == pytest.approx(e["RC"] * e["IS"])
     assert (tmp_path / "v" / "routes-tiny-00-Town01.mp4").stat().st_size > 0
     assert "mean DS" in res["table"] and res["suite_version"] >= 1
+    # the code that drove it is on record: results of other code are not paired per episode
+    assert res["code_hash"] == code_hash()[:16] and res["git_revision"]
     with pytest.raises(BevkitError, match="cannot run with 'target_heatmap'"):
         evaluate(str(tmp_path / "a"), "routes-tiny", obs="target_heatmap", progress=False)
 

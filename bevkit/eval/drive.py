@@ -33,6 +33,10 @@ each) and ``perception_ms``: mean milliseconds per step of ``render`` (cameras +
 trip), ``simplebev``, ``route``, ``redlight`` and their ``total``, over all steps of the suite
 (per episode in ``episodes[i].perception_ms``).
 
+Each result records the git revision and a hash of bevkit's sources (``code_hash``): the same
+agent on the same suite scores differently after a change to the simulator, so results from
+different code are not paired episode for episode.
+
 Resume: with ``--cache DIR`` each finished episode's result is written to
 ``DIR/FINGERPRINT/episode-NN.json`` as soon as it ends; the fingerprint hashes what the result
 depends on (suite, agent weights and metadata, pipeline, perception checkpoints, bevkit's
@@ -198,13 +202,19 @@ def evaluation_fingerprint(agent, suite: str, obs: str, used: dict) -> str:
         if f.suffix in (".safetensors", ".json") and not f.name.startswith("eval-"):
             h.update(f.name.encode())
             h.update(f.read_bytes())
-    code = hashlib.sha256()      # any change to bevkit's code may change the episodes
-    for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
-        code.update(f.read_bytes())
     key = {"suite": suite, "suite_hash": suite_hash(suite), "agent": agent.name,
            "agent_files": h.hexdigest(), "obs": obs, "models": used, "bevkit": __version__,
-           "code": code.hexdigest()}
+           "code": code_hash()}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def code_hash() -> str:
+    """SHA-256 of bevkit's Python sources: any change to the code may change the episodes, so
+    results record it (with the git revision) and the episode cache is keyed by it."""
+    code = hashlib.sha256()
+    for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
+        code.update(f.read_bytes())
+    return code.hexdigest()
 
 
 class EpisodeCache:
@@ -317,13 +327,14 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
             for k, res in zip(todo, tqdm(pool.imap(_worker, pending), total=len(pending),
                                          desc=desc, disable=not progress)):
                 finished(k, res)
+    from bevkit.agents import git_revision
     summary = summarise(results)
     summary["policy_ms_per_step"] = float(np.mean([r["policy_ms_per_step"] for r in results]))
     out = {"suite": suite, "suite_version": SUITE_VERSION, "suite_hash": suite_hash(suite),
            "agent": agent.name, "agent_folder": _portable(ref), "obs": obs,
            "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
            "wall_s": round(time.perf_counter() - t0, 1), "workers": workers,
-           "backend": backend}
+           "backend": backend, "git_revision": git_revision(), "code_hash": code_hash()[:16]}
     if used:
         out["models"] = used
         out["perception_ms"] = perception_mean(results)
