@@ -19,6 +19,7 @@ from bevkit.env import perception as P
 from bevkit.env.pipelines import Pipeline, check_compatible
 from bevkit.env.roach_env import RoachEnv
 from bevkit.train.supervised import train
+from conftest import load_tool
 
 TINY = dict(preset="tiny", towns=["Town01"], training=False,
             overrides=["sim.vehicles=3", "sim.pedestrians=3"])
@@ -321,16 +322,6 @@ def test_an_agent_is_driven_with_the_checkpoints_it_was_trained_with(tmp_path, m
     assert models_for_agent(old, "pred_tl_binary") == P.resolve_models()
 
 
-def _tool(name):
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_path):
     from bevkit.agents import save_agent
     from bevkit.models.roach_policy import RoachPolicy
@@ -338,7 +329,7 @@ def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_p
     save_agent(tmp_path / "agent", RoachPolicy(15, 48, 6),
                {"name": "toy", "obs": "privileged", "preset": "tiny", "env_preset": "tiny",
                 "seed": 0})
-    tool = _tool("collision_trace")
+    tool = load_tool("collision_trace")
     gt = tool.trace_episode(str(tmp_path / "agent"), "privileged", "endless-tiny", 0,
                             max_steps=5)
     assert [r["step"] for r in gt["steps"]] == [1, 2, 3, 4, 5]
@@ -378,7 +369,7 @@ def test_collision_trace_compares_the_seen_route_with_the_true_one(models, tmp_p
 
 def test_route_left_offset_is_the_mean_column_shift_in_metres():
     from bevkit.geometry import BevGrid
-    tool = _tool("collision_trace")
+    tool = load_tool("collision_trace")
     grid = BevGrid(48, 48 / 38.4)                  # the tiny raster: 1.25 px per m
     true = np.zeros((48, 48), bool)
     true[:, 20:24] = True                          # a straight route

@@ -15,6 +15,7 @@ from bevkit.cli import main
 from bevkit.config import get_config
 from bevkit.models import redlight as rl
 from bevkit.train import redlight as T
+from conftest import load_tool
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -403,17 +404,8 @@ def test_cameras_the_dataset_or_rig_lacks_are_refused(data, run2, tmp_path, caps
 # -------------------------------------------------------------------------------------------------
 # tools/redlight_errors.py (the diagnosis behind reports/cpu/redlight)
 # -------------------------------------------------------------------------------------------------
-def _tool(name):
-    """A script of tools/ imported as a module."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_label_context_names_each_frame_by_its_place_in_the_label_sequence():
-    tool = _tool("redlight_errors")
+    tool = load_tool("redlight_errors")
     red = np.array([0] * 12 + [1] * 14 + [0] * 12, bool)
     speed = np.where(np.arange(38) < 20, 3.0, 0.0)          # standing from frame 20 on
     ctx = tool.label_context(red, speed)
@@ -424,7 +416,7 @@ def test_label_context_names_each_frame_by_its_place_in_the_label_sequence():
 
 
 def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, capsys):
-    tool = _tool("redlight_errors")
+    tool = load_tool("redlight_errors")
     out = tool.main(["--ckpt", str(run2), "--data", str(data), "--calibration", "--json"])
     assert out["split"] == "train" and out["frames"] == 30           # episode 0 only
     (ep,) = out["episodes"]
@@ -439,7 +431,7 @@ def test_errors_tool_scores_the_calibration_episodes_per_episode(data, run2, cap
 
 
 def test_trace_stretches_give_the_channels_onset_lag_and_the_run_after():
-    tool = _tool("redlight_trace")
+    tool = load_tool("redlight_trace")
     label = [0] * 4 + [1] * 6 + [0] * 4 + [1] * 3 + [0] * 2
     chan = [1, 0, 0, 0] + [0, 0, 1, 1, 0, 1] + [0] * 4 + [0, 0, 0] + [0, 0]
     event = [0] * 10 + [1] + [0] * 8            # a run one step after the first stretch
@@ -462,7 +454,7 @@ def test_trace_runs_a_suite_episode_with_the_classifier_in_the_loop(run2, tmp_pa
     from bevkit.models.roach_policy import RoachPolicy
     save_agent(tmp_path / "agent", RoachPolicy(12, 48, 6),
                {"name": "toy-tl", "obs": "gt_tl_binary", "preset": "tiny", "seed": 0})
-    tool = _tool("redlight_trace")
+    tool = load_tool("redlight_trace")
     tr = tool.trace_episode(str(tmp_path / "agent"), "endless-tiny", 0,
                             models={"redlight": str(run2)}, max_steps=4)
     assert [r["step"] for r in tr["steps"]] == [1, 2, 3, 4]
@@ -668,7 +660,7 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
     from bevkit.render.camera import default_rig
     from bevkit.render.scene import red_lamp_centres
     from bevkit.sim.layouts import get_town
-    tool = _tool("redlight_stops")
+    tool = load_tool("redlight_stops")
     assert tool.stretches([0, 1, 1, 0, 1, 0, 0, 1]) == [(1, 2), (4, 4), (7, 7)]
     town = get_town("Town03")
     centres = town.stop_zones.mean(axis=1)
@@ -719,7 +711,7 @@ def test_stops_tool_names_the_light_of_each_red_stretch(tmp_path):
 
 
 def test_ablate_tool_scores_grey_inputs_and_moved_boxes_with_the_same_weights():
-    tool = _tool("redlight_ablate")
+    tool = load_tool("redlight_ablate")
     torch.manual_seed(0)
     model = rl.RedLightClassifier(rl.preset_config(
         "tiny", crops=(("cam_front", 0.5, 0.2, 0.3, 0.3),))).eval()

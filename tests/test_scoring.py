@@ -1,5 +1,7 @@
 """Closed-loop scoring (DS, RC, IS) and suites (issue 7)."""
 
+import json
+
 import pytest
 
 from bevkit import BevkitError
@@ -138,3 +140,27 @@ def test_drive_cache_resumes_an_interrupted_suite_and_keeps_evaluations_apart(tm
     assert len(list(cache.iterdir())) == 2
     assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == before
     assert other["agent_folder"] != resumed["agent_folder"]
+
+
+def test_compare_drives_counts_the_episodes_that_moved_and_refuses_other_suites(tmp_path):
+    from conftest import load_tool
+    tool = load_tool("compare_drives")
+
+    def result(folder, ds, suite="endless-cpu", seeds=(1000, 1001, 2000)):
+        eps = [{"town": f"Town0{s // 1000}", "seed": s, "DS": d} for s, d in zip(seeds, ds)]
+        p = tmp_path / folder / "privileged" / "roach-cpu-s0.json"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps({"suite": suite, "agent": "roach-cpu-s0", "episodes": eps,
+                                 "mean": {"DS": sum(ds) / len(ds)}}))
+
+    result("old", [0.5, 0.8, 0.2])
+    result("new", [0.5, 0.8, 0.5])
+    res = tool.compare(tmp_path / "old", tmp_path / "new")
+    (row,) = res["rows"]
+    assert row["identical_episodes"] == 2 and row["delta"] == pytest.approx(0.1)
+    assert row["largest_change"] == {"town": "Town02", "seed": 2000, "old": 0.2, "new": 0.5}
+    assert res["experiments"]["privileged"]["new_DS"] == pytest.approx(0.6)
+    assert "| privileged/roach-cpu-s0.json | 0.500 | 0.600 | +0.100 | 2/3 |" in tool.markdown(res)
+    result("new", [0.5, 0.8], suite="endless-tiny", seeds=(1000, 1001))
+    with pytest.raises(SystemExit, match="drove different episodes"):
+        tool.compare(tmp_path / "old", tmp_path / "new")

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import load_tool
 
 from bevkit import BevkitError
 from bevkit.geometry import BEV_AREA_M, BevGrid
@@ -229,19 +230,9 @@ def test_pretrained_backbone_loads_from_a_local_file(tmp_path):
 # -------------------------------------------------------------------------------------------------
 # tools/mask_iou_bounds.py (what the raster allows, reports/cpu/simplebev.md)
 # -------------------------------------------------------------------------------------------------
-def _bounds_tool():
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "tools" / "mask_iou_bounds.py"
-    spec = importlib.util.spec_from_file_location("mask_iou_bounds", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_mask_bounds_perturb_exactly():
     import numpy as np
-    tool = _bounds_tool()
+    tool = load_tool("mask_iou_bounds")
     m = np.zeros((8, 8), bool)
     m[2:6, 3] = True                                     # a 1 px line, 4 px long
     right = tool.shifted(m, 0, 1)
@@ -261,7 +252,7 @@ def test_mask_bounds_perturb_exactly():
 
 def test_mask_bounds_cli_prints_bounds_for_a_dataset(two_town_tiny_dataset, capsys):
     import json
-    tool = _bounds_tool()
+    tool = load_tool("mask_iou_bounds")
     tool.main(["--data", str(two_town_tiny_dataset), "--split", "all", "--preset", "tiny",
                "--frames", "10", "--json"])
     out = json.loads(capsys.readouterr().out)
