@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from bevkit import BevkitError
 from bevkit.eval.drive import SUITES, suite_episodes, suite_hash
@@ -86,6 +87,7 @@ def test_drive_harness_on_a_tiny_suite(tmp_path):
     assert "mean DS" in res["table"] and res["suite_version"] >= 1
     # the code that drove it is on record: results of other code are not paired per episode
     assert res["code_hash"] == code_hash()[:16] and res["git_revision"]
+    assert res["platform"]["torch"] == torch.__version__ and res["platform"]["cpu"]
     with pytest.raises(BevkitError, match="cannot run with 'target_heatmap'"):
         evaluate(str(tmp_path / "a"), "routes-tiny", obs="target_heatmap", progress=False)
 

@@ -33,17 +33,19 @@ each) and ``perception_ms``: mean milliseconds per step of ``render`` (cameras +
 trip), ``simplebev``, ``route``, ``redlight`` and their ``total``, over all steps of the suite
 (per episode in ``episodes[i].perception_ms``).
 
-Each result records the git revision and a hash of bevkit's sources (``code_hash``): the same
-agent on the same suite scores differently after a change to the simulator, so results from
-different code are not paired episode for episode.
+Each result records the git revision, a hash of bevkit's sources (``code_hash``) and the
+numerical platform (``platform``: CPU, torch's CPU capability, library versions). The same agent
+on the same suite can score differently after a change to the code, and also on another
+machine with the same code (docs/rl.md, "Scores and the machine"), so results that differ in
+either are not paired episode for episode.
 
 Resume: with ``--cache DIR`` each finished episode's result is written to
 ``DIR/FINGERPRINT/episode-NN.json`` as soon as it ends; the fingerprint hashes what the result
 depends on (suite, agent weights and metadata, pipeline, perception checkpoints, bevkit's
-version and source). Running the same evaluation again reuses its episodes and runs only the
-others, so an interrupted suite continues where it stopped; a different evaluation (or the same
-after a code change) gets a folder of its own. Episodes are seeded, so a resumed suite scores as
-one run does.
+version and source, the platform). Running the same evaluation again reuses its episodes and
+runs only the others, so an interrupted suite continues where it stopped; a different
+evaluation (or the same after a code change, or on another platform) gets a folder of its own.
+Episodes are seeded, so a resumed suite scores as one run does.
 """
 
 from __future__ import annotations
@@ -204,7 +206,7 @@ def evaluation_fingerprint(agent, suite: str, obs: str, used: dict) -> str:
             h.update(f.read_bytes())
     key = {"suite": suite, "suite_hash": suite_hash(suite), "agent": agent.name,
            "agent_files": h.hexdigest(), "obs": obs, "models": used, "bevkit": __version__,
-           "code": code_hash()}
+           "code": code_hash(), "platform": platform_info()}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -215,6 +217,28 @@ def code_hash() -> str:
     for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
         code.update(f.read_bytes())
     return code.hexdigest()
+
+
+def platform_info() -> dict:
+    """The numerical platform of an evaluation. The same code and weights drive some episodes
+    differently on another CPU or library build: the policy's actions differ in the last bits,
+    and the closed loop amplifies that (docs/rl.md, "Scores and the machine"). So results
+    record it, and the episode cache keeps platforms apart."""
+    import platform
+
+    import cv2
+    import torch
+    cpu = platform.processor()
+    try:                                 # Linux names the model here; elsewhere keep the above
+        cpu = next(line.split(":", 1)[1].strip() for line in
+                   Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu or platform.machine(), "machine": platform.machine(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "numpy": np.__version__, "opencv": cv2.__version__,
+            "python": platform.python_version()}
 
 
 class EpisodeCache:
@@ -334,7 +358,8 @@ def evaluate(agent_ref: str, suite: str, obs: str | None = None, workers: int = 
            "agent": agent.name, "agent_folder": _portable(ref), "obs": obs,
            "trained_obs": agent.pipeline, "mean": summary, "episodes": results,
            "wall_s": round(time.perf_counter() - t0, 1), "workers": workers,
-           "backend": backend, "git_revision": git_revision(), "code_hash": code_hash()[:16]}
+           "backend": backend, "git_revision": git_revision(), "code_hash": code_hash()[:16],
+           "platform": platform_info()}
     if used:
         out["models"] = used
         out["perception_ms"] = perception_mean(results)
