@@ -415,6 +415,20 @@ def test_select_best_keeps_the_policy_of_the_best_held_out_evaluation(tmp_path):
     assert meta["last_eval"]["DS"] == best["DS"]
 
 
+def test_held_out_check_scores_the_same_in_worker_processes():
+    # each episode is seeded on its own, so spreading them over processes (each with its own
+    # env, running another subset in another order) must not change a single score
+    from bevkit.train.ppo import evaluate_policy
+    torch.manual_seed(0)
+    policy = RoachPolicy(15, 48, 6).eval()
+    with torch.no_grad():                  # a driver that accelerates, so the episodes differ
+        policy.alpha.bias[0], policy.beta.bias[0] = 3.0, -3.0
+    one = evaluate_policy(policy, "privileged", "tiny", 3, 40, towns=("Town01", "Town02"))
+    two = evaluate_policy(policy, "privileged", "tiny", 3, 40, towns=("Town01", "Town02"),
+                          workers=2)
+    assert one == two and one["RC"] > 0.0
+
+
 def test_a_policy_that_ignores_controls_is_blind_to_them_and_reloads_so(tmp_path):
     from bevkit.agents import load_agent, save_agent
     torch.manual_seed(0)

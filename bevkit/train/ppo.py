@@ -46,7 +46,9 @@ The warm start's environment steps and time count in the run's budget and are re
 
 Model selection (``select_best``): each periodic evaluation (`evaluate_policy`: held-out
 seeds, never the suite's) that beats the best DS so far saves the policy as ``agent-best/``;
-the warm start's evaluation takes part.
+the warm start's evaluation takes part. ``eval_workers`` spreads a check's episodes over
+processes with the same scores, so a longer check (more episodes, which the selection needs:
+one agent's DS on 12 episodes has a standard error of about 0.1) costs less of the budget.
 
 Output folder (``--out``): ``last.pt`` (resume state: policy, optimiser, counters, curve; torch
 ``weights_only``-loadable), ``agent/`` (the frozen-agent format of `bevkit.agents`), ``curve.csv``,
@@ -108,6 +110,7 @@ class PPOConfig:
     eval_every: int = 0               # updates between evaluations, 0 = none
     eval_episodes: int = 2
     eval_steps: int = 600
+    eval_workers: int = 1             # processes for each held-out check (same scores)
     towns: tuple = ()                 # () = all six
     env_overrides: tuple = ()         # simulator config overrides for training
     # imitation warm start (DAgger on the autopilot), 0 steps = none (ROACH has none)
@@ -261,32 +264,60 @@ def _final_reason(infos: dict, done: np.ndarray) -> np.ndarray:
     return out
 
 
-def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int,
-                    seed: int = 12345, towns=()) -> dict:
-    """A quick closed-loop check during training: `episodes` endless episodes of `steps` steps
-    (evaluation densities, Beta mode), scored like the endless suite."""
-    from bevkit.env.roach_env import RoachEnv
+def _drive_held_out(policy, env, town: str, seed: int, steps: int) -> dict:
+    """One held-out episode in ``env`` (reset to ``town``, ``seed``), scored like the endless
+    suite."""
     from bevkit.eval.scoring import NOMINAL_SPEED_MPS, score_episode
+    o, info = env.reset(seed=seed, options={"town": town, "seed": seed})
+    events, done = [], False
+    while not done:
+        bev = torch.as_tensor(o["bev"])[None]
+        meas = torch.as_tensor(o["measurements"])[None]
+        a, _, _ = policy.act(bev, meas, deterministic=True)
+        o, r, term, trunc, info = env.step(a[0].numpy())
+        events += info.get("events", [])
+        done = term or trunc
+    # the planned duration, as the suite does: an episode ended early by a route deviation or
+    # a block must not score a high RC on its few metres
+    nominal = steps * env.world.dt * NOMINAL_SPEED_MPS
+    return score_episode(events, info["route_completed_m"], nominal, info["driven_m"],
+                         info["outside_m"])
+
+
+_HELD_OUT = {}      # a check worker's policy and env, built once per process
+
+
+def _held_out_worker_init(policy, obs: str, env_preset: str, towns: list, steps: int):
+    from bevkit.env.roach_env import RoachEnv
+    torch.set_num_threads(1)
+    _HELD_OUT.update(policy=policy, steps=steps, env=RoachEnv(
+        preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps))
+
+
+def _held_out_worker(town_seed: tuple) -> dict:
+    return _drive_held_out(_HELD_OUT["policy"], _HELD_OUT["env"], *town_seed,
+                           _HELD_OUT["steps"])
+
+
+def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int,
+                    seed: int = 12345, towns=(), workers: int = 1) -> dict:
+    """A quick closed-loop check during training: `episodes` endless episodes of `steps` steps
+    (evaluation densities, Beta mode), scored like the endless suite. ``workers`` > 1 drives
+    them in that many spawned processes, one torch thread each, with the same scores (each
+    episode is seeded on its own): the check then takes a fraction of the time on more
+    cores."""
+    from bevkit.env.roach_env import RoachEnv
     from bevkit.sim.layouts import TOWNS
     towns = list(towns) or list(TOWNS)
-    env = RoachEnv(preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps)
-    res = []
-    for k in range(episodes):
-        o, info = env.reset(seed=seed + k, options={"town": towns[k % len(towns)],
-                                                     "seed": seed + k})
-        events, done = [], False
-        while not done:
-            bev = torch.as_tensor(o["bev"])[None]
-            meas = torch.as_tensor(o["measurements"])[None]
-            a, _, _ = policy.act(bev, meas, deterministic=True)
-            o, r, term, trunc, info = env.step(a[0].numpy())
-            events += info.get("events", [])
-            done = term or trunc
-        # the planned duration, as the suite does: an episode ended early by a route
-        # deviation or a block must not score a high RC on its few metres
-        nominal = steps * env.world.dt * NOMINAL_SPEED_MPS
-        res.append(score_episode(events, info["route_completed_m"], nominal, info["driven_m"],
-                                 info["outside_m"]))
+    jobs = [(towns[k % len(towns)], seed + k) for k in range(episodes)]
+    if workers > 1 and episodes > 1:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(min(workers, episodes), _held_out_worker_init,
+                                          (policy, obs, env_preset, towns, steps)) as pool:
+            res = pool.map(_held_out_worker, jobs)
+    else:
+        env = RoachEnv(preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps)
+        res = [_drive_held_out(policy, env, town, s, steps) for town, s in jobs]
     return {k: float(np.mean([r[k] for r in res])) for k in ("DS", "RC", "IS")}
 
 
@@ -413,7 +444,7 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
 
 # May change when a run is resumed: the budget, and how the same computation is executed
 # (threads, sync or async envs), so a run started on one core can go on with two.
-RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector")
+RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector", "eval_workers")
 
 
 def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
@@ -532,8 +563,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         if changed:
             raise BevkitError(
                 f"{out} was trained with other hyper-parameters ({', '.join(changed)}); resume "
-                f"it with the same --hp settings (only --steps, --minutes, torch_threads and "
-                f"vector may change) or choose another --out")
+                f"it with the same --hp settings (only --steps, --minutes, torch_threads, "
+                f"vector and eval_workers may change) or choose another --out")
         policy.load_state_dict(saved["policy"])
         opt.load_state_dict(saved["optimizer"])
         state.update(saved["state"])
@@ -575,7 +606,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         agent-best/ (ties keep the earlier policy)."""
         policy.eval()
         ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
-                             towns=ppo.towns)
+                             towns=ppo.towns, workers=ppo.eval_workers)
         ev["step"] = step
         if after:
             ev["after"] = after
