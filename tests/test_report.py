@@ -172,6 +172,35 @@ def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
             f"{m:+.3f} +- {sd / 2:.3f} | roach-cpu-s0 +0.025, roach-cpu-s1 -0.100 |") in text
 
 
+def test_paired_figures_say_when_their_results_were_driven_apart(tmp_path):
+    from bevkit.report.study import driven_apart, paired_differences
+
+    def res(agent, ds, **record):
+        return {"agent": agent, "mean": {"DS": sum(ds) / 2, "RC": 1.0, "IS": 1.0},
+                "episodes": [{"index": i, "DS": v} for i, v in enumerate(ds)], **record}
+    here = {"code_hash": "c1", "platform": {"cpu": "A"}}
+    assert driven_apart(res("a", [0, 0]), res("a", [0, 0])) is None     # neither records it
+    assert driven_apart(res("a", [0, 0], **here), res("a", [0, 0], **here)) is None
+    assert driven_apart(res("a", [0, 0], **here), res("a", [0, 0])) == "code"
+    assert driven_apart(res("a", [0, 0], **here),
+                        res("a", [0, 0], code_hash="c1", platform={"cpu": "B"})) == "machine"
+    drive = {"privileged": [res("roach-cpu-s0", [0.8, 0.6], **here),
+                            res("roach-cpu-s1", [0.4, 0.9], **here)],
+             "pred_road_lane": [res("roach-cpu-s0", [0.7, 0.6], **here),
+                                res("roach-cpu-s1", [0.4, 0.8])]}    # an older result
+    d = paired_differences(drive, "pred_road_lane", "privileged")
+    assert d["apart"] == {"roach-cpu-s1": "code"} and d["episodes"] == 4
+    root = tmp_path / "r"
+    for exp, rows in drive.items():
+        (root / "drive" / exp).mkdir(parents=True)
+        for r in rows:
+            (root / "drive" / exp / f"{r['agent']}.json").write_text(json.dumps(r))
+    text = write_report(root)
+    assert ("over 4 paired episodes; driven apart (other code: roach-cpu-s1), so not truly "
+            "paired)") in text
+    assert "- predicted roads and lanes (no fine-tuning); driven apart (other code" in text
+
+
 def test_goals_say_met_or_missed_by_how_much_and_what_costs_the_ds(results):
     from bevkit.report.study import goal_lines
 

@@ -249,7 +249,8 @@ def findings(iou4, iou2, drive) -> list[str]:
         se = f" +- {pd['se']:.3f} (s.e.)" if pd["se"] is not None else ""
         out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
                    f"DS): {'reproduced' if pd['mean'] >= -0.1 else 'not reproduced'} (bevkit "
-                   f"{pd['mean']:+.3f}{se} over {pd['episodes']} paired episodes).")
+                   f"{pd['mean']:+.3f}{se} over {pd['episodes']} paired episodes"
+                   f"{apart_note(pd)}).")
     elif pr is not None and r is not None:
         out.append(f"Predicted roads and lanes cost little without fine-tuning (thesis -0.049 "
                    f"DS): {'reproduced' if pr - r <= 0.1 else 'not reproduced'} (bevkit "
@@ -428,23 +429,47 @@ PAIRED = {"pred_road_lane": "privileged", "pred_route_frozen": "privileged",
           "pred_tl_binary_frozen": "gt_tl_binary"}
 
 
+def driven_apart(a: dict, b: dict) -> str | None:
+    """What two results record differently about how they were driven ("code" or "machine"),
+    or None. An agent's episodes change with the machine's floating point, and may with the
+    code (docs/rl.md, "Scores and the machine"), so such results are not truly paired. Results
+    from before these records (session 26) record neither, and are not flagged among
+    themselves."""
+    for key, what in (("code_hash", "code"), ("platform", "machine")):
+        if (key in a or key in b) and a.get(key) != b.get(key):
+            return what
+    return None
+
+
 def paired_differences(drive: dict, exp: str, base: str) -> dict | None:
     """DS of ``exp`` minus ``base`` for the agents in both, episode by episode (matched by
-    suite index): mean and standard error over the episodes, and each agent's suite mean."""
+    suite index): mean and standard error over the episodes, each agent's suite mean, and the
+    agents whose two results were driven apart (`driven_apart`: agent -> what differs)."""
     a = {r.get("agent"): r for r in drive.get(exp, []) if r.get("episodes")}
     b = {r.get("agent"): r for r in drive.get(base, []) if r.get("episodes")}
-    diffs, per_agent = [], {}
+    diffs, per_agent, apart = [], {}, {}
     for agent in sorted(set(a) & set(b)):
         eb = {e["index"]: e["DS"] for e in b[agent]["episodes"]}
         d = [e["DS"] - eb[e["index"]] for e in a[agent]["episodes"] if e["index"] in eb]
         if d:
             diffs += d
             per_agent[agent] = sum(d) / len(d)
+            if why := driven_apart(a[agent], b[agent]):
+                apart[agent] = why
     if not diffs:
         return None
     m, sd = mean_std(diffs)
     se = sd / math.sqrt(len(diffs)) if sd is not None else None
-    return {"mean": m, "se": se, "episodes": len(diffs), "per_agent": per_agent}
+    return {"mean": m, "se": se, "episodes": len(diffs), "per_agent": per_agent,
+            "apart": apart}
+
+
+def apart_note(d: dict) -> str:
+    """A caveat for paired figures whose results were driven apart, else ''."""
+    if not d.get("apart"):
+        return ""
+    return ("; driven apart (other " + ", ".join(sorted(set(d["apart"].values()))) + ": "
+            + ", ".join(d["apart"]) + "), so not truly paired")
 
 
 def paired_table(drive: dict) -> str:
@@ -458,12 +483,15 @@ def paired_table(drive: dict) -> str:
              "Episodes diverge after the first differing action, so single episodes swing "
              "widely; the pooled mean is what bounds a loss.", "",
              "| swap | baseline | episodes | DS difference | per agent |", "|---|---|---|---|---|"]
+    notes = []
     for exp, base, d in rows:
         per = ", ".join(f"{k} {v:+.3f}" for k, v in d["per_agent"].items())
         cell = f"{d['mean']:+.3f}" + (f" +- {d['se']:.3f}" if d["se"] is not None else "")
         lines.append(f"| {EXPERIMENTS[exp][0]} | {EXPERIMENTS[base][0]} | {d['episodes']} | "
                      f"{cell} | {per} |")
-    return "\n".join(lines) + "\n"
+        if d["apart"]:
+            notes.append(f"- {EXPERIMENTS[exp][0]}{apart_note(d)}.")
+    return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
 
 
 # result folders under drive/ that are not thesis experiments, shown in their own table
