@@ -93,7 +93,7 @@ import torch
 
 from bevkit import BevkitError
 from bevkit.models import redlight as rl
-from bevkit.train.supervised import Task, TrainConfig
+from bevkit.train.supervised import Task, TrainConfig, recorded_run
 
 # every 2nd frame (0.2 s apart): neighbouring frames are nearly identical
 CALIB_STRIDE = 2
@@ -488,14 +488,7 @@ def recorded_choices(out) -> dict:
     """The backbone, cameras, crops and training options a red-light run folder's
     ``train.json`` records ({} for a new folder); runs from before these options were
     front-only and calibrated on their training frames."""
-    import json
-    p = Path(out) / "train.json" if out is not None else None
-    if p is None or not p.is_file():
-        return {}
-    try:
-        run = json.loads(p.read_text())
-    except ValueError:
-        return {}            # the loop refuses the folder with the reason
+    run = recorded_run(out) if out is not None else {}
     if run.get("task") != "redlight":
         return {}
     opts = (run.get("train") or {}).get("options") or {}

@@ -627,14 +627,21 @@ def kept_step(state: dict, keep: str) -> int:
     return state["best_step"]
 
 
+def recorded_run(out) -> dict:
+    """The ``train.json`` of the run folder ``out``, which a resume reads its defaults from;
+    {} for a new folder, or for one the loop will refuse with the reason."""
+    try:
+        run = json.loads((Path(out) / "train.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return {}
+    return run if isinstance(run, dict) else {}
+
+
 def recorded_keep(out) -> str | None:
     """The ``keep`` choice that the run folder ``out`` records (None for a new folder), so that
     a resume without ``--keep`` keeps the run's."""
-    p = Path(out) / "train.json"
-    try:
-        return (json.loads(p.read_text()).get("train") or {}).get("keep", "best")
-    except (OSError, ValueError, AttributeError):
-        return None          # no run there, or one the loop refuses with the reason
+    run = recorded_run(out)
+    return (run.get("train") or {}).get("keep", "best") if run else None
 
 
 def one_cycle(progress: float, peak: float, pct_start: float = 0.1, div: float = 25.0,
@@ -776,4 +783,4 @@ __all__ = ["TrainConfig", "Task", "train", "run_validation", "val_subset", "read
            "load_state", "load_weights", "init_weights", "write_outputs", "dataset_fingerprint",
            "save_best", "write_curve", "is_distributed", "rank", "world_size", "is_main",
            "setup_distributed", "wrap_ddp", "agree", "mean_over_ranks", "from_main",
-           "augment_rng", "KEEP", "kept_step", "recorded_keep"]
+           "augment_rng", "KEEP", "kept_step", "recorded_keep", "recorded_run"]
