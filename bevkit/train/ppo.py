@@ -303,9 +303,9 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
                     seed: int = 12345, towns=(), workers: int = 1) -> dict:
     """A quick closed-loop check during training: `episodes` endless episodes of `steps` steps
     (evaluation densities, Beta mode), scored like the endless suite. ``workers`` > 1 drives
-    them in that many spawned processes, one torch thread each, with the same scores (each
-    episode is seeded on its own): the check then takes a fraction of the time on more
-    cores."""
+    them in that many spawned processes, one torch thread each: the check takes a fraction of
+    the time on more cores, with the scores of one process on one thread (each episode is
+    seeded on its own; tests/test_ppo.py)."""
     from bevkit.env.roach_env import RoachEnv
     from bevkit.sim.layouts import TOWNS
     towns = list(towns) or list(TOWNS)
