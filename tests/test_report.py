@@ -141,6 +141,15 @@ def test_closed_loop_strip_writes_one_column_per_frame(tmp_path):
                           episode=7)
 
 
+def report_of(root, drive: dict) -> str:
+    """The report of a results folder holding just ``drive`` (experiment -> result rows)."""
+    for exp, rows in drive.items():
+        (root / "drive" / exp).mkdir(parents=True)
+        for r in rows:
+            (root / "drive" / exp / f"{r['agent']}.json").write_text(json.dumps(r))
+    return write_report(root)
+
+
 def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
     from bevkit.report.study import paired_differences
 
@@ -162,12 +171,7 @@ def test_paired_differences_match_episodes_by_index_and_pool_agents(tmp_path):
     assert d["mean"] == pytest.approx(m) and d["se"] == pytest.approx(sd / 2)
     assert d["per_agent"] == pytest.approx({"roach-cpu-s0": 0.025, "roach-cpu-s1": -0.1})
     assert paired_differences(drive, "pred_tl_binary_frozen", "gt_tl_binary") is None
-    root = tmp_path / "r"
-    for exp, rows in drive.items():
-        (root / "drive" / exp).mkdir(parents=True)
-        for r in rows:
-            (root / "drive" / exp / f"{r['agent']}.json").write_text(json.dumps(r))
-    text = write_report(root)
+    text = report_of(tmp_path / "r", drive)
     assert ("| predicted roads and lanes (no fine-tuning) | privileged expert | 4 | "
             f"{m:+.3f} +- {sd / 2:.3f} | roach-cpu-s0 +0.025, roach-cpu-s1 -0.100 |") in text
 
@@ -190,12 +194,7 @@ def test_paired_figures_say_when_their_results_were_driven_apart(tmp_path):
                                 res("roach-cpu-s1", [0.4, 0.8])]}    # an older result
     d = paired_differences(drive, "pred_road_lane", "privileged")
     assert d["apart"] == {"roach-cpu-s1": "code"} and d["episodes"] == 4
-    root = tmp_path / "r"
-    for exp, rows in drive.items():
-        (root / "drive" / exp).mkdir(parents=True)
-        for r in rows:
-            (root / "drive" / exp / f"{r['agent']}.json").write_text(json.dumps(r))
-    text = write_report(root)
+    text = report_of(tmp_path / "r", drive)
     assert ("over 4 paired episodes; driven apart (other code: roach-cpu-s1), so not truly "
             "paired)") in text
     assert "- predicted roads and lanes (no fine-tuning); driven apart (other code" in text
