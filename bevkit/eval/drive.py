@@ -50,6 +50,7 @@ Episodes are seeded, so a resumed suite scores as one run does.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -210,15 +211,18 @@ def evaluation_fingerprint(agent, suite: str, obs: str, used: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
+@functools.cache
 def code_hash() -> str:
     """SHA-256 of bevkit's Python sources: any change to the code may change the episodes, so
-    results record it (with the git revision) and the episode cache is keyed by it."""
+    results record it (with the git revision) and the episode cache is keyed by it. Read once
+    per process: the fingerprint and the result name the code that was loaded."""
     code = hashlib.sha256()
     for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
         code.update(f.read_bytes())
     return code.hexdigest()
 
 
+@functools.cache
 def platform_info() -> dict:
     """The numerical platform of an evaluation. The same code and weights drive some episodes
     differently on another CPU or library build: the policy's actions differ in the last bits,
