@@ -79,6 +79,8 @@ def test_bad_inputs_are_refused():
         build("tiny", pretrained="/nonexistent/weights.safetensors")
     with pytest.raises(BevkitError):
         preset_config("huge")
+    with pytest.raises(BevkitError, match=r"unknown timm backbone 'resnet_nope'.*e\.g\. resnet18"):
+        build("tiny", backbone="resnet_nope")
 
 
 # -------------------------------------------------------------------------------------------------

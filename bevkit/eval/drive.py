@@ -142,6 +142,25 @@ def start_episode(agent, episode: dict, obs: str, models=None, expert: bool = Fa
     return env, o, info
 
 
+def drive_loop(env, o, info, act, on_step=None):
+    """Drive ``env`` from its observation ``o`` and ``info`` with ``act(o, info) -> action``
+    until the episode ends; ``on_step(action, info)`` after each step. The one episode loop of
+    the suite and of the trainer's held-out check. Returns (events, last info, steps, seconds
+    spent in ``act``)."""
+    events, done, act_s, steps = [], False, 0.0, 0
+    while not done:
+        t = time.perf_counter()
+        a = act(o, info)
+        act_s += time.perf_counter() - t
+        o, r, term, trunc, info = env.step(a)
+        steps += 1
+        events += info.get("events", [])
+        done = term or trunc
+        if on_step is not None:
+            on_step(a, info)
+    return events, info, steps, act_s
+
+
 def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = None,
                 models=None) -> dict:
     """Run one suite episode with a frozen agent; returns its scores."""
@@ -156,21 +175,16 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
         from bevkit.render.video import VideoComposer, VideoWriter
         composer = VideoComposer(env.world.town, env.grid, renderer=env.renderer)
         writer = VideoWriter(video, fps=round(1 / dt))
-    events, done, policy_s, steps = [], False, 0.0, 0
+    def write_frame(a, info):
+        writer.write(composer.frame(env._snap, env._layers, text=[
+            f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
+            f"done {info['route_completed_m']:.0f} m"], town_name=episode["town"]))
+
+    act = agent.act if expert else (lambda o, info: agent.act(o))
     t0 = time.perf_counter()
     try:
-        while not done:
-            t1 = time.perf_counter()
-            a = agent.act(o, info) if expert else agent.act(o)
-            policy_s += time.perf_counter() - t1
-            o, r, term, trunc, info = env.step(a)
-            steps += 1
-            events += info.get("events", [])
-            done = term or trunc
-            if writer is not None:
-                writer.write(composer.frame(env._snap, env._layers, text=[
-                    f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
-                    f"done {info['route_completed_m']:.0f} m"], town_name=episode["town"]))
+        events, info, steps, policy_s = drive_loop(env, o, info, act,
+                                                   write_frame if writer else None)
     finally:
         if writer is not None:
             writer.close()

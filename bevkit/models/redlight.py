@@ -67,6 +67,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from bevkit import BevkitError
+from bevkit.models import check_backbone
 from bevkit.models.checkpoint import check_spec
 
 DEFAULT_POS_WEIGHT = 2.0
@@ -231,16 +232,6 @@ def preset_config(preset: str = "cpu", **overrides) -> RedLightConfig:
 # -------------------------------------------------------------------------------------------------
 # the model
 # -------------------------------------------------------------------------------------------------
-def check_backbone(name: str) -> str:
-    """``name`` if timm knows the model, else a clear error."""
-    import timm
-
-    if name not in timm.list_models():
-        raise BevkitError(f"unknown timm backbone '{name}' (a name of timm.list_models(), "
-                          "e.g. resnet18, resnet10t, efficientnet_b0)")
-    return name
-
-
 def _make_backbone(cfg: RedLightConfig) -> nn.Module:
     import timm
 

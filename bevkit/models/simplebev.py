@@ -37,6 +37,7 @@ import torch.nn.functional as F
 
 from bevkit import BevkitError
 from bevkit.geometry import BEV_AREA_M, BevGrid
+from bevkit.models import check_backbone
 from bevkit.render.camera import CameraRig, default_rig
 
 DEFAULT_POS_WEIGHT = {"pedestrian": 15.0, "lane": 8.0, "vehicle": 5.0, "road": 1.0}
@@ -296,8 +297,7 @@ class BevDecoder(nn.Module):
 def _make_backbone(cfg: SimpleBEVConfig) -> nn.Module:
     import timm
 
-    if cfg.backbone not in timm.list_models():
-        raise BevkitError(f"unknown timm backbone '{cfg.backbone}'")
+    check_backbone(cfg.backbone)
     if cfg.pretrained is None:
         return timm.create_model(cfg.backbone, pretrained=False, features_only=True)
     path = os.fspath(cfg.pretrained)

@@ -267,16 +267,16 @@ def _final_reason(infos: dict, done: np.ndarray) -> np.ndarray:
 def _drive_held_out(policy, env, town: str, seed: int, steps: int) -> dict:
     """One held-out episode in ``env`` (reset to ``town``, ``seed``), scored like the endless
     suite."""
+    from bevkit.eval.drive import drive_loop
     from bevkit.eval.scoring import NOMINAL_SPEED_MPS, score_episode
-    o, info = env.reset(seed=seed, options={"town": town, "seed": seed})
-    events, done = [], False
-    while not done:
+
+    def act(o, info):
         bev = torch.as_tensor(o["bev"])[None]
         meas = torch.as_tensor(o["measurements"])[None]
-        a, _, _ = policy.act(bev, meas, deterministic=True)
-        o, r, term, trunc, info = env.step(a[0].numpy())
-        events += info.get("events", [])
-        done = term or trunc
+        return policy.act(bev, meas, deterministic=True)[0][0].numpy()
+
+    o, info = env.reset(seed=seed, options={"town": town, "seed": seed})
+    events, info, _, _ = drive_loop(env, o, info, act)
     # the planned duration, as the suite does: an episode ended early by a route deviation or
     # a block must not score a high RC on its few metres
     nominal = steps * env.world.dt * NOMINAL_SPEED_MPS
