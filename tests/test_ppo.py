@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import load_tool
 from gymnasium import spaces
 from torch.distributions import Beta
 
@@ -413,6 +414,15 @@ def test_select_best_keeps_the_policy_of_the_best_held_out_evaluation(tmp_path):
     meta = json.loads((out / "agent-best" / "agent.json").read_text())
     assert meta["training"]["global_step"] == best["step"]
     assert meta["last_eval"]["DS"] == best["DS"]
+    # tools/ppo_runs.py reads the same figures back, the best check marked once
+    tool = load_tool("ppo_runs")
+    row = tool.summarize(out)
+    assert [c["DS"] for c in row["checks"]] == [e["DS"] for e in evals]
+    assert [c["step"] for c in row["checks"] if c["best"]] == [best["step"]]
+    assert row["ppo_steps"] == 256 and row["warm_start_labels"] == 64
+    assert row["warm_start_rounds"] == 1 and row["check_episodes"] == 1
+    assert f"**{best['DS']:.3f}**" in tool.markdown([row])
+    assert tool.main([str(tmp_path)]) == 2                # no last.pt: a clear error, exit 2
 
 
 def test_held_out_check_scores_the_same_in_worker_processes():
