@@ -175,6 +175,7 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
         from bevkit.render.video import VideoComposer, VideoWriter
         composer = VideoComposer(env.world.town, env.grid, renderer=env.renderer)
         writer = VideoWriter(video, fps=round(1 / dt))
+
     def write_frame(a, info):
         writer.write(composer.frame(env._snap, env._layers, text=[
             f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
