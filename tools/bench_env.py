@@ -4,7 +4,8 @@ env_steps_per_s: `RoachEnv` (cpu preset: 96 px BEV, no cameras), Town03 with 60 
 100 pedestrians, one core; actions from the route follower (its time excluded), resets included
 when an episode ends. ppo_steps_per_s: the whole PPO loop (rollout + update) at the cpu preset,
 two updates of 1024 steps, one torch thread; env_share is the share of that time spent in
-env.step. highway_env_steps_per_s: stock highway-env `intersection-v1` with its default config
+env.step. ``--ppo-threads 1,2`` also times the loop at each thread count, with the speed-up
+over one thread. highway_env_steps_per_s: stock highway-env `intersection-v1` with its default config
 (random actions), in the same run. Each figure is given per wall-clock second and per CPU
 second of this process (the latter is what one free core would give when the machine is busy).
 """
@@ -47,11 +48,10 @@ def bench_env(steps: int) -> dict:
         "env_resets": resets}
 
 
-def bench_ppo(updates: int) -> dict:
+def bench_ppo(updates: int, threads: int = 1) -> dict:
     import torch
     from bevkit.train.ppo import get_ppo_config, train
-    torch.set_num_threads(1)
-    ppo = get_ppo_config("cpu")
+    ppo = get_ppo_config("cpu", torch_threads=threads)   # the trainer sets the thread count
     ppo.total_steps = updates * ppo.n_steps * ppo.n_envs
     ppo.max_minutes = 0.0
     ppo.eval_every = 0
@@ -60,9 +60,18 @@ def bench_ppo(updates: int) -> dict:
     with tempfile.TemporaryDirectory() as d:
         s = train(ppo, seed=0, out=d, progress=False)
     cpu = time.process_time() - p0
+    torch.set_num_threads(1)
     return {"ppo_steps_per_s": round(s["steps_per_s"], 1), "ppo_env_share": round(
         s["env_share"], 3), "ppo_steps": s["global_step"],
         "ppo_steps_per_cpu_s": round(s["global_step"] / max(cpu, 1e-9), 1)}
+
+
+def bench_ppo_threads(updates: int, threads: list[int]) -> dict:
+    """The PPO loop at each torch thread count, and each one's speed over one thread's: does
+    a second core help the loop (`--hp torch_threads=N`)?"""
+    runs = {n: bench_ppo(updates, n)["ppo_steps_per_s"] for n in sorted({1, *threads})}
+    return {"ppo_steps_per_s_by_threads": runs,
+            "ppo_speedup_by_threads": {n: round(v / runs[1], 3) for n, v in runs.items()}}
 
 
 def bench_highway_env(steps: int) -> dict:
@@ -87,10 +96,21 @@ def main():
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--updates", type=int, default=2)
     ap.add_argument("--highway-steps", type=int, default=200)
+    ap.add_argument("--ppo-threads", metavar="N,N",
+                    help="also time the PPO loop at these torch thread counts, with the "
+                         "speed-up over one thread (e.g. 1,2)")
     args = ap.parse_args()
+    try:
+        threads = [int(n) for n in args.ppo_threads.split(",")] if args.ppo_threads else []
+    except ValueError:
+        ap.error(f"--ppo-threads: expected thread counts such as 1,2, got {args.ppo_threads!r}")
+    if any(n < 1 for n in threads):
+        ap.error("--ppo-threads: thread counts start at 1")
     out = {"preset": "cpu", "town": "Town03", "vehicles": 60, "pedestrians": 100}
     out.update(bench_env(args.steps))
     out.update(bench_ppo(args.updates))
+    if threads:
+        out.update(bench_ppo_threads(args.updates, threads))
     out.update(bench_highway_env(args.highway_steps))
     out["load_average_1min"] = round(os.getloadavg()[0], 2)   # other work on the machine
     out["cpus"] = os.cpu_count()
