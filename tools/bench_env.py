@@ -66,10 +66,12 @@ def bench_ppo(updates: int, threads: int = 1) -> dict:
         "ppo_steps_per_cpu_s": round(s["global_step"] / max(cpu, 1e-9), 1)}
 
 
-def bench_ppo_threads(updates: int, threads: list[int]) -> dict:
-    """The PPO loop at each torch thread count, and each one's speed over one thread's: does
-    a second core help the loop (`--hp torch_threads=N`)?"""
-    runs = {n: bench_ppo(updates, n)["ppo_steps_per_s"] for n in sorted({1, *threads})}
+def bench_ppo_threads(updates: int, threads: list[int], one_thread: float) -> dict:
+    """The PPO loop at each torch thread count, and each one's speed over one thread's
+    (``one_thread``, the run's own `bench_ppo` figure): does a second core help the loop
+    (`--hp torch_threads=N`)?"""
+    runs = {1: one_thread, **{n: bench_ppo(updates, n)["ppo_steps_per_s"]
+                              for n in sorted(set(threads) - {1})}}
     return {"ppo_steps_per_s_by_threads": runs,
             "ppo_speedup_by_threads": {n: round(v / runs[1], 3) for n, v in runs.items()}}
 
@@ -110,7 +112,7 @@ def main():
     out.update(bench_env(args.steps))
     out.update(bench_ppo(args.updates))
     if threads:
-        out.update(bench_ppo_threads(args.updates, threads))
+        out.update(bench_ppo_threads(args.updates, threads, out["ppo_steps_per_s"]))
     out.update(bench_highway_env(args.highway_steps))
     out["load_average_1min"] = round(os.getloadavg()[0], 2)   # other work on the machine
     out["cpus"] = os.cpu_count()

@@ -20,18 +20,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bevkit import BevkitError                                   # noqa: E402
-from bevkit.models.checkpoint import load_checkpoint             # noqa: E402
+from bevkit.train.ppo import read_run_state                      # noqa: E402
 
 
 def summarize(run: Path) -> dict:
     """The figures of one run folder (see the module doc)."""
-    ckpt = Path(run) / "last.pt"
-    if not ckpt.is_file():
-        raise BevkitError(f"{run}: there is no last.pt; give a `bevkit train ppo` run folder "
-                          f"(it writes last.pt after the warm start and every 5 updates)")
-    saved = load_checkpoint(ckpt, "give another run, or resume this one to rewrite it")
-    if not isinstance(saved, dict) or "state" not in saved or "ppo" not in saved.get("meta", {}):
-        raise BevkitError(f"{ckpt} is not the resume state of a PPO run")
+    saved = read_run_state(run, str(run), "give a `bevkit train ppo` run folder (it writes "
+                           "last.pt after the warm start and every 5 updates)")
     st, ppo = saved["state"], saved["meta"]["ppo"]
     bc = st.get("bc") or {}
     rounds = bc.get("rounds") or []

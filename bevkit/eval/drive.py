@@ -170,22 +170,21 @@ def run_episode(agent_ref: str, episode: dict, obs: str, video: str | None = Non
     expert = getattr(agent, "uses_expert", False)   # the autopilot reference driver
     env, o, info = start_episode(agent, episode, obs, models, expert)
     dt = env.cfg.sim.dt
-    writer = composer = None
+    writer = write_frame = None
     if video:
         from bevkit.render.video import VideoComposer, VideoWriter
         composer = VideoComposer(env.world.town, env.grid, renderer=env.renderer)
         writer = VideoWriter(video, fps=round(1 / dt))
 
-    def write_frame(a, info):
-        writer.write(composer.frame(env._snap, env._layers, text=[
-            f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
-            f"done {info['route_completed_m']:.0f} m"], town_name=episode["town"]))
+        def write_frame(a, info):
+            writer.write(composer.frame(env._snap, env._layers, text=[
+                f"acc {a[0]:+.2f} steer {a[1]:+.2f}",
+                f"done {info['route_completed_m']:.0f} m"], town_name=episode["town"]))
 
     act = agent.act if expert else (lambda o, info: agent.act(o))
     t0 = time.perf_counter()
     try:
-        events, info, steps, policy_s = drive_loop(env, o, info, act,
-                                                   write_frame if writer else None)
+        events, info, steps, policy_s = drive_loop(env, o, info, act, write_frame)
     finally:
         if writer is not None:
             writer.close()

@@ -284,14 +284,19 @@ def _drive_held_out(policy, env, town: str, seed: int, steps: int) -> dict:
                          info["outside_m"])
 
 
+def _held_out_env(obs: str, env_preset: str, towns: list, steps: int):
+    """The env of the held-out check: evaluation densities, episodes of ``steps`` steps."""
+    from bevkit.env.roach_env import RoachEnv
+    return RoachEnv(preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps)
+
+
 _HELD_OUT = {}      # a check worker's policy and env, built once per process
 
 
 def _held_out_worker_init(policy, obs: str, env_preset: str, towns: list, steps: int):
-    from bevkit.env.roach_env import RoachEnv
     torch.set_num_threads(1)
-    _HELD_OUT.update(policy=policy, steps=steps, env=RoachEnv(
-        preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps))
+    _HELD_OUT.update(policy=policy, steps=steps,
+                     env=_held_out_env(obs, env_preset, towns, steps))
 
 
 def _held_out_worker(town_seed: tuple) -> dict:
@@ -306,7 +311,6 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
     them in that many spawned processes, one torch thread each: the check takes a fraction of
     the time on more cores, with the scores of one process on one thread (each episode is
     seeded on its own; tests/test_ppo.py)."""
-    from bevkit.env.roach_env import RoachEnv
     from bevkit.sim.layouts import TOWNS
     towns = list(towns) or list(TOWNS)
     jobs = [(towns[k % len(towns)], seed + k) for k in range(episodes)]
@@ -316,7 +320,7 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
                                           (policy, obs, env_preset, towns, steps)) as pool:
             res = pool.map(_held_out_worker, jobs)
     else:
-        env = RoachEnv(preset=env_preset, obs=obs, towns=towns, training=False, max_steps=steps)
+        env = _held_out_env(obs, env_preset, towns, steps)
         res = [_drive_held_out(policy, env, town, s, steps) for town, s in jobs]
     return {k: float(np.mean([r[k] for r in res])) for k in ("DS", "RC", "IS")}
 
@@ -841,17 +845,24 @@ def parse_hyperparameters(items) -> dict:
     return out
 
 
-def steps_reached(run) -> int:
-    """The PPO steps the run folder ``run`` has reached, from its last.pt (`--steps-like`)."""
+def read_run_state(run, context: str, fix: str) -> dict:
+    """The resume state (``last.pt``) of the PPO run folder ``run``. A folder without one, a
+    corrupt file or another trainer's checkpoint is refused: "``context``: what is wrong;
+    ``fix``"."""
     from bevkit.models.checkpoint import load_checkpoint
     ckpt = Path(run) / "last.pt"
     if not ckpt.is_file():
-        raise BevkitError(f"--steps-like {run}: there is no {ckpt}; train that run first, or "
-                          f"give --steps N")
-    saved = load_checkpoint(ckpt, "retrain that run, or give --steps N")
+        raise BevkitError(f"{context}: there is no {ckpt}; {fix}")
+    saved = load_checkpoint(ckpt, fix)
     if not isinstance(saved, dict) or "obs" not in (saved.get("meta") or {}):
-        raise BevkitError(f"--steps-like {run}: {ckpt} is not the resume state of a PPO run; "
-                          f"give a `bevkit train ppo` folder, or --steps N")
+        raise BevkitError(f"{context}: {ckpt} is not the resume state of a PPO run; {fix}")
+    return saved
+
+
+def steps_reached(run) -> int:
+    """The PPO steps the run folder ``run`` has reached, from its last.pt (`--steps-like`)."""
+    saved = read_run_state(run, f"--steps-like {run}",
+                           "train that run first, or give --steps N")
     return int(saved["state"]["global_step"])
 
 
