@@ -42,7 +42,8 @@ KINDS = ("rear-end, lead stopped", "rear-end, lead moving", "crossing", "oncomin
 def collision_kind(x: float, y: float, rel_heading: float, other_speed: float) -> str:
     """The kind of a vehicle collision from the other vehicle's centre (x forward, y left, m)
     and heading (radians, relative to the ego's) in the ego frame, and its speed (m/s)."""
-    h = abs(math.degrees(math.atan2(math.sin(rel_heading), math.cos(rel_heading))))
+    from bevkit.geometry import wrap_angle
+    h = abs(math.degrees(float(wrap_angle(rel_heading))))
     if x < -1.0:
         return "hit from behind"
     if h < 30.0:
@@ -53,10 +54,11 @@ def collision_kind(x: float, y: float, rel_heading: float, other_speed: float) -
 
 
 def _ego_frame(world, k: int) -> tuple[float, float, float]:
-    from bevkit.geometry import world_to_ego
+    """Vehicle ``k``'s centre (x, y, m) and heading (radians, wrapped) in the ego frame."""
+    from bevkit.geometry import world_to_ego, wrap_angle
     ego = world.ego
     x, y = world_to_ego(world.traffic.xy[k:k + 1], ego.position, ego.heading)[0]
-    return float(x), float(y), float(world.traffic.yaw[k] - ego.heading)
+    return float(x), float(y), float(wrap_angle(world.traffic.yaw[k] - ego.heading))
 
 
 def select_episodes(suite: str, first: int, seconds: float | None = None,
@@ -101,8 +103,7 @@ def collisions(agent_ref: str, episodes: list[dict], obs: str = "privileged",
                 rows.append({"town": ep["town"], "seed": ep["seed"], "t": e["t"],
                              "kind": collision_kind(x, y, rel, v_other),
                              "x": round(x, 2), "y": round(y, 2),
-                             "rel_heading_deg": round(math.degrees(math.atan2(
-                                 math.sin(rel), math.cos(rel)))),
+                             "rel_heading_deg": round(math.degrees(rel)),
                              "ego_speed": round(float(w.ego.speed), 2),
                              "other_speed": round(v_other, 2),
                              "hazard_seen": any(seen)})
