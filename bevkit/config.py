@@ -57,11 +57,22 @@ class SimConfig:
 
 
 @dataclass
+class RewardConfig:
+    """Options of the PPO reward beyond SPEC 12's (`bevkit.env.roach_env`, docs/rl.md)."""
+
+    # also slow for a junction ahead while NPCs hold a connector crossing the route's (the
+    # autopilot's junction rule), as for a red light: without it the reward sees a crossing
+    # car only once its centre is within 2 m of the route, under half a second before impact
+    junction_hazard: bool = False
+
+
+@dataclass
 class Config:
     preset: str = "cpu"
     bev: BevConfig = field(default_factory=BevConfig)
     cameras: CameraInputConfig = field(default_factory=CameraInputConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
     schema_version: int = SCHEMA_VERSION
 
     def to_dict(self) -> dict[str, Any]:

@@ -11,8 +11,8 @@ from bevkit import BevkitError
 from bevkit.env import ENV_ID
 from bevkit.env.pipelines import Pipeline, check_compatible, gaussian_heatmap
 from bevkit.env.roach_env import (REASON_CODE, RoachEnv, _obstacle_distance, desired_speed,
-                                  hazard_distances, hazard_speed, light_distance, make_env,
-                                  reward_terms, route_frame)
+                                  hazard_distances, hazard_speed, junction_distance,
+                                  light_distance, make_env, reward_terms, route_frame)
 from bevkit.sim.town import GREEN, RED, YELLOW
 
 TINY = dict(preset="tiny", towns=["Town01"], overrides=["sim.vehicles=0", "sim.pedestrians=0"])
@@ -102,6 +102,58 @@ def test_red_light_five_metres_ahead_means_stop(env):
     place(env, k - 20)
     w.light_state[light] = RED                    # far away: full speed
     assert desired_speed(hazard_distances(w)) == 6.0
+
+
+def first_crossed_connector(w, unsignalised=False):
+    """Dense route index of the mouth of the first junction connector on the route (past 20 m)
+    that has conflicting connectors (and no light, if `unsignalised`), and one of those."""
+    town = w.town
+    for j in range(21, len(w.route.lanes)):
+        lane, before = int(w.route.lanes[j]), int(w.route.lanes[j - 1])
+        if town.is_connector[lane] and not town.is_connector[before] and \
+                town.conflicts[lane].size and not (unsignalised and
+                                                   town.light_of_lane[before] >= 0):
+            return j, int(town.conflicts[lane][0])
+    pytest.skip("no crossed junction connector on this route")
+
+
+def test_junction_hazard_option(env, monkeypatch):
+    w = env.world
+    k, other = first_crossed_connector(w)
+    held = np.zeros(len(w.town.lanes), np.int64)
+    monkeypatch.setattr(w.traffic, "held_lanes", lambda: held)
+    place(env, k - 6)
+    s = route_frame(w)[0]
+    assert junction_distance(w, s) == math.inf            # nobody holds a crossing connector
+    held[other] = 1
+    assert junction_distance(w, s) == pytest.approx(6.0, abs=1e-9)
+    # SPEC 12's reward ignores it; the option stops the ego 5 m before the mouth, like a red light
+    assert reward_terms(w, 0, 0)["v_des"] == 6.0
+    assert hazard_distances(w, s)["junction"] == math.inf
+    assert reward_terms(w, 0, 0, junction=True)["v_des"] == pytest.approx(1.2, abs=1e-9)
+    place(env, k - 5)
+    assert reward_terms(w, 0, 0, junction=True)["v_des"] == pytest.approx(0.0, abs=1e-9)
+    place(env, k - 25)                                     # beyond the look-ahead: full speed
+    assert reward_terms(w, 0, 0, junction=True)["v_des"] == 6.0
+    place(env, k + 1)                                      # on the connector: nothing to wait for
+    monkeypatch.setattr(w.ego, "lane_id", int(w.route.lanes[k + 1]))
+    assert junction_distance(w, route_frame(w)[0]) == math.inf
+
+
+@pytest.mark.parametrize("option", [False, True])
+def test_junction_hazard_reaches_the_env_reward(option, monkeypatch):
+    """Through `RoachEnv.step`: the ego 5 m before a junction whose crossing connectors are held
+    is asked to stop only with ``reward.junction_hazard=true`` (set by a config override)."""
+    e = RoachEnv(**{**TINY, "towns": ["Town03"], "overrides": TINY["overrides"] + [
+        f"reward.junction_hazard={str(option).lower()}"]})
+    e.reset(seed=0)
+    assert e.cfg.reward.junction_hazard is option
+    w = e.world
+    k, _ = first_crossed_connector(w, unsignalised=True)   # the lights change in a step
+    monkeypatch.setattr(w.traffic, "held_lanes", lambda: np.ones(len(w.town.lanes), np.int64))
+    place(e, k - 5, speed=0.0)
+    info = e.step(np.array([-1.0, 0.0], np.float32))[-1]
+    assert info["v_des"] == (pytest.approx(0.0, abs=0.7) if option else 6.0)
 
 
 def test_hazard_ramp_and_obstacles(env):

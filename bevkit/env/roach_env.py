@@ -13,9 +13,10 @@ brake (|a|); steer follows CARLA (+1 = right).
 Reward (all weights 1; `reward_terms`): r_speed = 1 - |v - v_des| / 6 with
 v_des = min(6, v_vehicle, v_pedestrian, v_light), each hazard term 6 * clip(d - d0, 0, 5) / 5,
 d0 = 8 m (vehicle ahead), 6 m (pedestrian on the road ahead), 5 m (red or yellow light's stop
-line ahead); r_position = -lateral / 2; r_rotation = -|heading error|; r_action = -0.1 when the
-steer changes by more than 0.01; r_terminal = -1 at any termination, minus the ego speed for
-collisions and red-light runs.
+line ahead; with ``reward.junction_hazard`` also 5 m for the mouth of a junction connector
+ahead while NPCs hold one crossing it); r_position = -lateral / 2; r_rotation = -|heading
+error|; r_action = -0.1 when the steer changes by more than 0.01; r_terminal = -1 at any
+termination, minus the ego speed for collisions and red-light runs.
 
 Termination (training): any collision, a red-light run, lateral offset above 3.5 m and growing,
 blocked (below 0.1 m/s for `sim.blocked_time_s`, 90 s, for any reason), a pedestrian box of the
@@ -161,14 +162,28 @@ def light_distance(world, s_ego: float) -> float:
     return float(d) if d > 0 else math.inf
 
 
-def hazard_distances(world, s_ego: float | None = None) -> dict:
+def junction_distance(world, s_ego: float) -> float:
+    """Distance along the route to the mouth of the first junction connector ahead that the ego
+    has not entered, while NPCs hold a connector crossing it (`World.held_crossing_ahead`, the
+    autopilot's rule for waiting at a junction); inf otherwise."""
+    k = world.held_crossing_ahead(LOOKAHEAD_M)
+    if k < 0:
+        return math.inf
+    d = world.progress + k - s_ego
+    return float(d) if d > 0 else math.inf
+
+
+def hazard_distances(world, s_ego: float | None = None, junction: bool = False) -> dict:
+    """Route distances to the hazards of the reward's desired speed; "junction" is inf unless
+    ``junction`` (the ``reward.junction_hazard`` option)."""
     if s_ego is None:
         s_ego = route_frame(world)[0]
     peds = world.peds
     on_road = peds.xy[np.asarray(peds.on_road, bool)] if len(peds.xy) else peds.xy
     return {"vehicle": _obstacle_distance(world, s_ego, world.traffic.xy, VEHICLE_CORRIDOR_M),
             "pedestrian": _obstacle_distance(world, s_ego, on_road, PED_CORRIDOR_M),
-            "light": light_distance(world, s_ego)}
+            "light": light_distance(world, s_ego),
+            "junction": junction_distance(world, s_ego) if junction else math.inf}
 
 
 def hazard_speed(d: float, d0: float) -> float:
@@ -181,14 +196,16 @@ def hazard_speed(d: float, d0: float) -> float:
 def desired_speed(hazards: dict) -> float:
     return min(V_MAX_DES, hazard_speed(hazards["vehicle"], D0_VEHICLE),
                hazard_speed(hazards["pedestrian"], D0_PEDESTRIAN),
-               hazard_speed(hazards["light"], D0_LIGHT))
+               hazard_speed(hazards["light"], D0_LIGHT),
+               hazard_speed(hazards.get("junction", math.inf), D0_LIGHT))
 
 
 def reward_terms(world, steer: float, prev_steer: float, reason: str = "",
-                 frame: tuple | None = None) -> dict:
-    """Every reward term of SPEC 12 for the world's current state (after a step)."""
+                 frame: tuple | None = None, junction: bool = False) -> dict:
+    """Every reward term of SPEC 12 for the world's current state (after a step);
+    ``junction``: the ``reward.junction_hazard`` option."""
     s, lat, herr = frame if frame is not None else route_frame(world)
-    hz = hazard_distances(world, s)
+    hz = hazard_distances(world, s, junction)
     v_des = desired_speed(hz)
     v = float(world.ego.speed)
     terms = {"r_speed": 1.0 - abs(v - v_des) / V_MAX_DES,
@@ -322,7 +339,8 @@ class RoachEnv(gym.Env):
         frame = route_frame(w)
         obs = self._observe()
         reason = self._termination(events, frame)
-        terms = reward_terms(w, control.steer, self.prev_steer, reason, frame)
+        terms = reward_terms(w, control.steer, self.prev_steer, reason, frame,
+                             self.cfg.reward.junction_hazard)
         self.prev_steer = control.steer
         self.prev_abs_lat = abs(frame[1])
         reward = (terms["r_speed"] + terms["r_position"] + terms["r_rotation"]
