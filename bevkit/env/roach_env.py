@@ -197,7 +197,7 @@ def desired_speed(hazards: dict) -> float:
     return min(V_MAX_DES, hazard_speed(hazards["vehicle"], D0_VEHICLE),
                hazard_speed(hazards["pedestrian"], D0_PEDESTRIAN),
                hazard_speed(hazards["light"], D0_LIGHT),
-               hazard_speed(hazards.get("junction", math.inf), D0_LIGHT))
+               hazard_speed(hazards["junction"], D0_LIGHT))
 
 
 def reward_terms(world, steer: float, prev_steer: float, reason: str = "",
