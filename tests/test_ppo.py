@@ -275,6 +275,59 @@ def test_init_fine_tunes_a_frozen_agent_and_records_it(tmp_path):
               init=str(tmp_path / "base" / "agent"))
 
 
+def test_policy_ema_averages_the_weights_across_updates_and_resumes(tmp_path):
+    from safetensors.torch import load_file
+    train(get_ppo_config("tiny", total_steps=128), seed=0, out=tmp_path / "base",
+          env_fn=ToyTask, progress=False)
+    start = load_file(str(tmp_path / "base" / "agent" / "policy.safetensors"))
+    out = tmp_path / "ema"
+
+    def run(steps):
+        train(get_ppo_config("tiny", total_steps=steps, policy_ema=0.75), seed=3, out=out,
+              env_fn=ToyTask, progress=False, init=str(tmp_path / "base" / "agent"))
+        saved = torch.load(out / "last.pt", weights_only=True)
+        agent = load_file(str(out / "agent" / "policy.safetensors"))
+        return saved, agent
+
+    # one update: the average is 0.75 x the starting policy + 0.25 x the updated one
+    saved, agent = run(128)
+    live = saved["policy"]
+    assert all(torch.allclose(agent[k], 0.75 * start[k] + 0.25 * live[k], atol=1e-6)
+               for k in start)
+    assert not all(torch.equal(agent[k], live[k]) for k in start)
+    assert all(torch.equal(saved["policy_ema"]["module." + k], agent[k]) for k in start)
+    # a resume goes on from the saved average, not from the live policy
+    saved2, agent2 = run(256)
+    assert saved2["state"]["resumes"] == 1
+    assert all(torch.allclose(agent2[k], 0.75 * agent[k] + 0.25 * saved2["policy"][k],
+                              atol=1e-6) for k in start)
+    # off (the presets), agent/ is the live policy itself
+    saved, agent = torch.load(tmp_path / "base" / "last.pt", weights_only=True), start
+    assert "policy_ema" not in saved
+    assert all(torch.equal(agent[k], saved["policy"][k]) for k in start)
+    # the setting is part of what the run learns: a resume with another is refused
+    with pytest.raises(BevkitError, match=r"other hyper-parameters \(policy_ema 0.75 -> 0.0\)"):
+        train(get_ppo_config("tiny", total_steps=384), seed=3, out=out, env_fn=ToyTask,
+              progress=False, init=str(tmp_path / "base" / "agent"))
+
+
+def test_a_resume_reads_a_hyperparameter_the_run_predates_as_its_default(tmp_path):
+    out = tmp_path / "old"
+    train(get_ppo_config("tiny", total_steps=128), seed=1, out=out, env_fn=ToyTask,
+          progress=False)
+    saved = torch.load(out / "last.pt", weights_only=True)
+    del saved["meta"]["ppo"]["policy_ema"]          # as a run saved before the field existed
+    torch.save(saved, out / "last.pt")
+    before = (out / "last.pt").read_bytes()
+    with pytest.raises(BevkitError, match=r"other hyper-parameters \(policy_ema 0.0 -> 0.5\)"):
+        train(get_ppo_config("tiny", total_steps=256, policy_ema=0.5), seed=1, out=out,
+              env_fn=ToyTask, progress=False)
+    assert (out / "last.pt").read_bytes() == before
+    s = train(get_ppo_config("tiny", total_steps=256), seed=1, out=out, env_fn=ToyTask,
+              progress=False)
+    assert s["global_step"] == 256
+
+
 def test_init_is_refused_with_a_warm_start_or_other_channels(tmp_path):
     from bevkit.agents import save_agent
     save_agent(tmp_path / "a", RoachPolicy(15, 48, 6), {"name": "toy", "obs": "privileged",

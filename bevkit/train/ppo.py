@@ -22,33 +22,40 @@ Truncations (none in training: no time limit) are treated as terminations.
 Hyper-parameters: one dataclass per preset (`PRESETS`): ``paper`` = ROACH, ``cpu`` = tuned to
 finish on 2 cores within ``max_minutes``, ``tiny`` = a few updates for tests.
 
-Imitation warm start (``bc_steps > 0``, the cpu preset; not in ROACH, which trains 10 M steps
-from scratch): before PPO, ``bc_rounds`` rounds of DAgger. Round r drives the vector env for
-``bc_steps / bc_rounds`` steps, executing per step the autopilot's action with probability
-``bc_beta ** r`` (round 0: the expert only) and the policy's sample otherwise; every visited
-state is labelled with the autopilot's action (``RoachEnv(expert=True)`` puts it in the info),
-and after each round the policy is fitted to all labels so far for ``bc_epochs`` passes:
-KL(target || policy) per action dimension, where the target is the Beta whose mode is the
-expert's x = (a + 1) / 2 (clamped to [0.01, 0.99]) and whose concentration alpha + beta is
-``bc_concentration``, plus the value loss on the rounds' discounted returns (scaled by their variance), so PPO starts from a
-driver and a critic. Why not the plain log-likelihood of x: with deterministic labels its optimum
-is an infinitely peaked Beta, and on the way one concentration is driven into softplus's flat
-region (alpha or beta stuck at 1, where the mode sits at an end of the range); the KL to a
-fixed-width target has its optimum at the target and keeps both above 1. The measurement
-vector holds the previous step's controls, which in the expert's own driving predict its next
-action almost perfectly; a policy that learns to copy them never leaves a stop ("copycat").
-``policy_ignore_controls`` (cpu) removes them from the policy's input altogether (the network
-zeroes them, in training and evaluation alike); ``bc_control_dropout`` (the older remedy, off
-in cpu) instead gives a share of the imitation samples random controls. ``bc_brake_weight``
-weighs the samples where the expert brakes. ``bc_coef > 0`` keeps that KL in the PPO loss.
-The warm start's environment steps and time count in the run's budget and are reported
-(``state["bc"]``).
+Imitation warm start (``bc_steps > 0``, the cpu preset; not in ROACH, which trains 10 M steps from
+scratch): before PPO, ``bc_rounds`` rounds of DAgger. Round r drives the vector env for ``bc_steps /
+bc_rounds`` steps, executing per step the autopilot's action with probability ``bc_beta ** r``
+(round 0: the expert only) and the policy's sample otherwise; every visited state is labelled with
+the autopilot's action (``RoachEnv(expert=True)`` puts it in the info), and after each round the
+policy is fitted to all labels so far for ``bc_epochs`` passes: KL(target || policy) per action
+dimension, where the target is the Beta whose mode is the expert's x = (a + 1) / 2 (clamped to
+[0.01, 0.99]) and whose concentration alpha + beta is ``bc_concentration``, plus the value loss on
+the rounds' discounted returns (scaled by their variance), so PPO starts from a driver and a critic.
+Why not the plain log-likelihood of x: with deterministic labels its optimum is an infinitely peaked
+Beta, and on the way one concentration is driven into softplus's flat region (alpha or beta stuck at
+1, where the mode sits at an end of the range); the KL to a fixed-width target has its optimum at
+the target and keeps both above 1. The measurement vector holds the previous step's controls, which
+in the expert's own driving predict its next action almost perfectly; a policy that learns to copy
+them never leaves a stop ("copycat"). ``policy_ignore_controls`` (cpu) removes them from the
+policy's input altogether (the network zeroes them, in training and evaluation alike);
+``bc_control_dropout`` (the older remedy, off in cpu) instead gives a share of the imitation samples
+random controls. ``bc_brake_weight`` weighs the samples where the expert brakes. ``bc_coef > 0``
+keeps that KL in the PPO loss. The warm start's environment steps and time count in the run's budget
+and are reported (``state["bc"]``).
 
 Model selection (``select_best``): each periodic evaluation (`evaluate_policy`: held-out
 seeds, never the suite's) that beats the best DS so far saves the policy as ``agent-best/``;
 the warm start's evaluation takes part. ``eval_workers`` spreads a check's episodes over
 processes with the same scores, so a longer check (more episodes, which the selection needs:
 one agent's DS on 12 episodes has a standard error of about 0.1) costs less of the budget.
+
+Policy averaging (``policy_ema`` > 0, off in every preset): PPO's policy moves between
+neighbouring updates more than its checks can tell apart (two updates apart, the share of
+waiting states where the mode throttles went from 14 % to 31 %), and the frozen agent drives
+that policy's mode. With a decay d, the weights after each update are averaged as
+ema = d * ema + (1 - d) * policy (`torch.optim.swa_utils.AveragedModel`), starting from the
+policy PPO starts from; the checks, ``agent-best/`` and ``agent/`` use the average. ``last.pt``
+keeps both, so a resume goes on with the same average.
 
 Output folder (``--out``): ``last.pt`` (resume state: policy, optimiser, counters, curve; torch
 ``weights_only``-loadable), ``agent/`` (the frozen-agent format of `bevkit.agents`), ``curve.csv``,
@@ -70,6 +77,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.distributions import Beta, kl_divergence
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from bevkit import BevkitError
 from bevkit.models.roach_policy import RoachPolicy, log_prob_x
@@ -127,6 +135,9 @@ class PPOConfig:
     # model selection: keep agent-best/, the policy with the best DS on the held-out
     # evaluation episodes (seeds 12345 + k, never the suite's), the warm start included
     select_best: bool = False
+    # > 0: an exponential moving average of the policy's weights (this decay per update) is
+    # what the checks drive and agent-best/ and agent/ hold; rollouts still use the live policy
+    policy_ema: float = 0.0
 
 
 PRESETS = {
@@ -453,10 +464,14 @@ RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector", "ev
 
 def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
     """'name saved -> now' for every hyper-parameter (except RESUMABLE_FIELDS) that differs; a run
-    saved before the hyper-parameters were kept in last.pt is not checked."""
+    saved before the hyper-parameters were kept in last.pt is not checked. A field added after
+    the run was saved reads as its default, which is the behaviour the run had."""
+    if not saved:
+        return []
     now = _jsonable(ppo)
-    return [f"{k} {saved[k]} -> {now[k]}" for k in sorted(saved or {})
-            if k in now and k not in RESUMABLE_FIELDS and saved[k] != now[k]]
+    saved = {**_jsonable(PPOConfig()), **saved}
+    return [f"{k} {saved[k]} -> {now[k]}" for k in sorted(now)
+            if k not in RESUMABLE_FIELDS and saved[k] != now[k]]
 
 
 def _models_text(models: dict) -> str:
@@ -542,6 +557,12 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
 
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
              "episodes": 0, "resumes": 0, "curve": [], "evals": []}
+    saved_ema = None
+    ema = None              # the averaged policy (policy_ema > 0), made once PPO starts
+
+    def driver():
+        """The policy the checks drive and the frozen agents hold."""
+        return ema.module if ema is not None else policy
     if ckpt.exists():
         from bevkit.models.checkpoint import load_checkpoint
         saved = load_checkpoint(ckpt, "delete it to start the run over")
@@ -570,6 +591,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                 f"it with the same --hp settings (only --steps, --minutes, torch_threads, "
                 f"vector and eval_workers may change) or choose another --out")
         policy.load_state_dict(saved["policy"])
+        saved_ema = saved.get("policy_ema")
         opt.load_state_dict(saved["optimizer"])
         state.update(saved["state"])
         state["resumes"] += 1
@@ -608,8 +630,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     def evaluate_and_select(step: int, after: str | None = None) -> dict:
         """The periodic held-out evaluation; with select_best, a new best DS is saved as
         agent-best/ (ties keep the earlier policy)."""
-        policy.eval()
-        ev = evaluate_policy(policy, obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
+        driver().eval()
+        ev = evaluate_policy(driver(), obs, env_preset, ppo.eval_episodes, ppo.eval_steps,
                              towns=ppo.towns, workers=ppo.eval_workers)
         ev["step"] = step
         if after:
@@ -618,7 +640,7 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         best = state.get("best")
         if ppo.select_best and (best is None or ev["DS"] > best["DS"]):
             state["best"] = dict(ev)
-            save_agent(out / "agent-best", policy, {**meta, "training": {
+            save_agent(out / "agent-best", driver(), {**meta, "training": {
                 "global_step": step, "selected_by": "held-out evaluation DS"},
                 "last_eval": ev})
         return ev
@@ -637,6 +659,13 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
             **meta, "name": f"{name}-warmstart", "training": {
                 "global_step": 0, "bc": state["bc"], "elapsed_s": state["elapsed_s"]},
             "last_eval": state["evals"][-1] if state["evals"] else None})
+    if ppo.policy_ema > 0:
+        # after the warm start or --init: the average starts from the policy PPO starts from
+        ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(ppo.policy_ema),
+                            use_buffers=True)
+        ema.update_parameters(policy)
+        if saved_ema is not None:
+            ema.load_state_dict(saved_ema)
     ep_ret = np.zeros(N)
     ep_len = np.zeros(N, np.int64)
     recent: list[float] = [c["ep_return"] for c in state["curve"][-20:]]
@@ -652,11 +681,12 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         state["elapsed_s"] = elapsed0 + time.perf_counter() - t_start
         tmp = out / "last.pt.tmp"
         torch.save({"policy": policy.state_dict(), "optimizer": opt.state_dict(),
+                    **({"policy_ema": ema.state_dict()} if ema is not None else {}),
                     "state": state, "meta": {k: meta[k] for k in ("obs", "preset", "seed", "ppo",
                                                                   "init", "models") if k in meta},
                     "torch_rng": torch.get_rng_state()}, tmp)
         tmp.replace(ckpt)
-        save_agent(out / "agent", policy, {**meta, "training": {
+        save_agent(out / "agent", driver(), {**meta, "training": {
             k: state[k] for k in ("global_step", "update", "elapsed_s", "episodes")},
             "last_eval": state["evals"][-1] if state["evals"] else None})
         write_curve(out, state)
@@ -764,6 +794,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
                     for g in opt.param_groups:
                         g["lr"] = state["lr"]
                 break
+        if ema is not None:
+            ema.update_parameters(policy)
         state["update"] += 1
         wall = time.perf_counter() - t_start
         sps = steps_this_run / max(wall, 1e-9)
