@@ -663,9 +663,10 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         # after the warm start or --init: the average starts from the policy PPO starts from
         ema = AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(ppo.policy_ema),
                             use_buffers=True)
-        ema.update_parameters(policy)
         if saved_ema is not None:
             ema.load_state_dict(saved_ema)
+        else:
+            ema.update_parameters(policy)
     ep_ret = np.zeros(N)
     ep_len = np.zeros(N, np.int64)
     recent: list[float] = [c["ep_return"] for c in state["curve"][-20:]]
