@@ -15,8 +15,8 @@ from torch.distributions import Beta
 
 from bevkit import BevkitError
 from bevkit.env.roach_env import REASON_CODE
-from bevkit.models.roach_policy import (RoachPolicy, beta_mode, conv_strides, log_prob_action,
-                                        log_prob_x)
+from bevkit.models.roach_policy import (RoachPolicy, beta_mode, conv_strides, default_layout,
+                                        log_prob_action, log_prob_x)
 from bevkit.train.ppo import (ACC_GO, ACC_NONE, ACC_STOP, exploration_loss,
                               exploration_targets, gae, get_ppo_config, train)
 
@@ -32,6 +32,32 @@ def test_policy_shapes_per_preset(size, flat):
     assert (alpha > 1).all() and (beta > 1).all()      # softplus + 1
     assert not any(isinstance(m, torch.nn.Conv2d) and m.padding != (0, 0) for m in p.modules())
     assert conv_strides(64)                              # any other size adapts
+
+
+def test_uint8_input_is_scaled_exactly_and_a_channels_last_policy_computes_the_same():
+    torch.manual_seed(0)
+    p = RoachPolicy(15, 48, 6).eval()
+    bev = torch.randint(0, 256, (5, 15, 48, 48), dtype=torch.uint8)
+    meas = torch.randn(5, 6)
+    with torch.no_grad():
+        ref = p(bev.float() / 255.0, meas)
+        assert all(torch.equal(a, b) for a, b in zip(p(bev, meas), ref))   # uint8 path
+        cl = RoachPolicy(15, 48, 6).eval()
+        cl.load_state_dict(p.state_dict())
+        cl.to(memory_format=torch.channels_last)
+        assert cl.cnn[0].weight.is_contiguous(memory_format=torch.channels_last)
+        for x in (bev, bev.contiguous(memory_format=torch.channels_last)):
+            for a, b in zip(cl(x, meas), ref):     # another summation order: close, not equal
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    # the checks and saved agents get the weights in the default layout, the policy untouched
+    assert default_layout(p) is p
+    back = default_layout(cl)
+    assert back is not cl and all(q.is_contiguous() for q in back.parameters())
+    assert cl.cnn[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert not back.training and all(torch.equal(back.state_dict()[k], v)
+                                     for k, v in cl.state_dict().items())
+    with torch.no_grad():
+        assert all(torch.equal(a, b) for a, b in zip(back(bev, meas), ref))
 
 
 def test_beta_mode_and_log_prob_match_torch():
@@ -178,6 +204,19 @@ def test_resume_continues_and_refuses_another_setup(tmp_path):
               env_fn=ToyTask, progress=False)
     torch.set_num_threads(threads)
     assert s["global_step"] == 384 and s["updates"] == 3
+    # so does the memory layout (the preset trains channels-last); the saved agent is in the
+    # default layout either way
+    cl = torch.channels_last
+    assert saved["policy"]["cnn.0.weight"].is_contiguous(memory_format=cl)
+    s = train(get_ppo_config("tiny", total_steps=512, channels_last=False), seed=1, out=out,
+              env_fn=ToyTask, progress=False)
+    saved = torch.load(out / "last.pt", weights_only=True)
+    assert s["global_step"] == 512 and not saved["policy"]["cnn.0.weight"].is_contiguous(
+        memory_format=cl)
+    from safetensors.torch import load_file
+
+    from bevkit.agents import WEIGHTS
+    assert all(w.is_contiguous() for w in load_file(str(out / "agent" / WEIGHTS)).values())
 
 
 def test_a_second_trainer_on_a_run_folder_in_use_is_refused(tmp_path):

@@ -3,9 +3,11 @@
 env_steps_per_s: `RoachEnv` (cpu preset: 96 px BEV, no cameras), Town03 with 60 vehicles and
 100 pedestrians, one core; actions from the route follower (its time excluded), resets included
 when an episode ends. ppo_steps_per_s: the whole PPO loop (rollout + update) at the cpu preset,
-two updates of 1024 steps, one torch thread; env_share is the share of that time spent in
-env.step. ``--ppo-threads 1,2`` also times the loop at each thread count, with the speed-up
-over one thread. highway_env_steps_per_s: stock highway-env `intersection-v1` with its default config
+two updates of 1024 steps, one torch thread, the encoder trained channels-last as the preset
+does; env_share is the share of that time spent in env.step. The same loop in the default
+memory layout is the baseline (ppo_steps_per_s_contiguous, ppo_channels_last_speedup).
+``--ppo-threads 1,2`` also times the loop at each thread count, with the speed-up over one
+thread. highway_env_steps_per_s: stock highway-env `intersection-v1` with its default config
 (random actions), in the same run. Each figure is given per wall-clock second and per CPU
 second of this process (the latter is what one free core would give when the machine is busy).
 """
@@ -48,10 +50,11 @@ def bench_env(steps: int) -> dict:
         "env_resets": resets}
 
 
-def bench_ppo(updates: int, threads: int = 1) -> dict:
+def bench_ppo(updates: int, threads: int = 1, channels_last: bool = True) -> dict:
     import torch
     from bevkit.train.ppo import get_ppo_config, train
-    ppo = get_ppo_config("cpu", torch_threads=threads)   # the trainer sets the thread count
+    # the trainer sets the thread count
+    ppo = get_ppo_config("cpu", torch_threads=threads, channels_last=channels_last)
     ppo.total_steps = updates * ppo.n_steps * ppo.n_envs
     ppo.max_minutes = 0.0
     ppo.eval_every = 0
@@ -111,6 +114,11 @@ def main():
     out = {"preset": "cpu", "town": "Town03", "vehicles": 60, "pedestrians": 100}
     out.update(bench_env(args.steps))
     out.update(bench_ppo(args.updates))
+    # the baseline: the same loop with the encoder in the default memory layout
+    base = bench_ppo(args.updates, channels_last=False)
+    out["ppo_steps_per_s_contiguous"] = base["ppo_steps_per_s"]
+    out["ppo_env_share_contiguous"] = base["ppo_env_share"]
+    out["ppo_channels_last_speedup"] = round(out["ppo_steps_per_s"] / base["ppo_steps_per_s"], 3)
     if threads:
         out.update(bench_ppo_threads(args.updates, threads, out["ppo_steps_per_s"]))
     out.update(bench_highway_env(args.highway_steps))

@@ -22,6 +22,7 @@ checkpoint (`RoachPolicy.spec()`), which is what loading checks.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -108,8 +109,13 @@ class RoachPolicy(nn.Module):
                    ignore_controls=bool(spec.get("ignore_controls", False)))
 
     def features(self, bev: torch.Tensor, meas: torch.Tensor) -> torch.Tensor:
+        if (bev.dim() == 4 and not bev.is_contiguous(memory_format=torch.channels_last)
+                and self.cnn[0].weight.is_contiguous(memory_format=torch.channels_last)):
+            # weights made channels-last (`bevkit.train.ppo`): the input follows, while still
+            # uint8 (a quarter of the bytes of the float copy)
+            bev = bev.contiguous(memory_format=torch.channels_last)
         if bev.dtype == torch.uint8:
-            bev = bev.float() / 255.0
+            bev = bev.float().div_(255.0)   # the same values as bev.float() / 255, one copy
         if self.ignore_controls:
             meas = torch.cat([torch.zeros_like(meas[..., :N_CONTROLS]), meas[..., N_CONTROLS:]],
                              -1)
@@ -134,6 +140,15 @@ class RoachPolicy(nn.Module):
         x = beta_mode(alpha, beta) if deterministic else Beta(alpha, beta).sample()
         x = x.clamp(X_EPS, 1 - X_EPS)
         return 2 * x - 1, x, value
+
+
+def default_layout(policy: nn.Module) -> nn.Module:
+    """The policy with every parameter in the default (contiguous) memory layout: itself when it
+    is, else a copy. Saved agents are loaded so, and a channels-last copy of the same weights
+    rounds differently, so whatever scores a policy that is then saved drives this one."""
+    if all(p.is_contiguous() for p in policy.parameters()):
+        return policy
+    return copy.deepcopy(policy).to(memory_format=torch.contiguous_format)
 
 
 def log_prob_x(dist: Beta, x: torch.Tensor) -> torch.Tensor:

@@ -80,7 +80,7 @@ from torch.distributions import Beta, kl_divergence
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from bevkit import BevkitError
-from bevkit.models.roach_policy import RoachPolicy, log_prob_x
+from bevkit.models.roach_policy import RoachPolicy, default_layout, log_prob_x
 from bevkit.train.runlock import claim, one_trainer_per_run
 from bevkit.train.stack_buffer import StackBuffer
 
@@ -115,6 +115,9 @@ class PPOConfig:
     max_minutes: float = 0.0          # wall-time budget over all resumes, 0 = none
     vector: str = "sync"              # "sync" or "async" (one process per env)
     torch_threads: int = 1
+    # train the conv encoder channels-last: the same maths in another memory layout, about twice
+    # as fast on a CPU (tools/bench_env.py); checks, agents and drives keep the default layout
+    channels_last: bool = True
     eval_every: int = 0               # updates between evaluations, 0 = none
     eval_episodes: int = 2
     eval_steps: int = 600
@@ -323,6 +326,7 @@ def evaluate_policy(policy, obs: str, env_preset: str, episodes: int, steps: int
     the time on more cores, with the scores of one process on one thread (each episode is
     seeded on its own; tests/test_ppo.py)."""
     from bevkit.sim.layouts import TOWNS
+    policy = default_layout(policy)      # the layout of the agent it may be saved as
     towns = list(towns) or list(TOWNS)
     jobs = [(towns[k % len(towns)], seed + k) for k in range(episodes)]
     if workers > 1 and episodes > 1:
@@ -458,8 +462,9 @@ def imitation_warmstart(policy, envs, o, infos, ppo: PPOConfig, seed: int, progr
 # the training loop
 
 # May change when a run is resumed: the budget, and how the same computation is executed
-# (threads, sync or async envs), so a run started on one core can go on with two.
-RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector", "eval_workers")
+# (threads, sync or async envs, memory layout), so a run started on one core can go on with two.
+RESUMABLE_FIELDS = ("total_steps", "max_minutes", "torch_threads", "vector", "eval_workers",
+                    "channels_last")
 
 
 def _changed_hyperparameters(saved: dict | None, ppo: PPOConfig) -> list[str]:
@@ -553,6 +558,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     C, H, W = bev_space.shape
     M = meas_space.shape[0]
     policy = RoachPolicy(C, H, M, ignore_controls=ppo.policy_ignore_controls)
+    if ppo.channels_last:   # the parameters stay the same objects, only their strides change
+        policy.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(policy.parameters(), lr=ppo.lr, eps=ppo.adam_eps)
 
     state = {"global_step": 0, "update": 0, "lr": ppo.lr, "kl_stops": 0, "elapsed_s": 0.0,
@@ -588,8 +595,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
         if changed:
             raise BevkitError(
                 f"{out} was trained with other hyper-parameters ({', '.join(changed)}); resume "
-                f"it with the same --hp settings (only --steps, --minutes, torch_threads, "
-                f"vector and eval_workers may change) or choose another --out")
+                f"it with the same --hp settings (only --steps, --minutes, "
+                f"{', '.join(RESUMABLE_FIELDS[2:])} may change) or choose another --out")
         policy.load_state_dict(saved["policy"])
         saved_ema = saved.get("policy_ema")
         opt.load_state_dict(saved["optimizer"])
@@ -615,6 +622,8 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
     T, N = ppo.n_steps, ppo.n_envs
     batch = T * N
     buf_bev = torch.zeros((T, N, C, H, W), dtype=torch.uint8)
+    if ppo.channels_last:   # (T, N, C, H, W) over channels-last memory: minibatches come out so
+        buf_bev = torch.zeros((T, N, H, W, C), dtype=torch.uint8).permute(0, 1, 4, 2, 3)
     buf_meas = torch.zeros((T, N, M))
     buf_x = torch.zeros((T, N, 2))
     buf_logp = torch.zeros((T, N))
