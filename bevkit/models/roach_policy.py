@@ -144,8 +144,9 @@ class RoachPolicy(nn.Module):
 
 def default_layout(policy: nn.Module) -> nn.Module:
     """The policy with every parameter in the default (contiguous) memory layout: itself when it
-    is, else a copy. Saved agents are loaded so, and a channels-last copy of the same weights
-    rounds differently, so whatever scores a policy that is then saved drives this one."""
+    is, else a copy. Saved agents load in that layout, and a channels-last copy of the same
+    weights rounds differently, so a check that drives this one scores what the saved agent
+    will drive."""
     if all(p.is_contiguous() for p in policy.parameters()):
         return policy
     return copy.deepcopy(policy).to(memory_format=torch.contiguous_format)

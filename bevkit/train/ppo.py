@@ -115,8 +115,9 @@ class PPOConfig:
     max_minutes: float = 0.0          # wall-time budget over all resumes, 0 = none
     vector: str = "sync"              # "sync" or "async" (one process per env)
     torch_threads: int = 1
-    # train the conv encoder channels-last: the same maths in another memory layout, about twice
-    # as fast on a CPU (tools/bench_env.py); checks, agents and drives keep the default layout
+    # train the conv encoder channels-last: the same maths in another memory layout, its forward
+    # and backward twice as fast on a CPU, the whole loop 1.44x (tools/bench_env.py); checks,
+    # saved agents and drives keep the default layout
     channels_last: bool = True
     eval_every: int = 0               # updates between evaluations, 0 = none
     eval_episodes: int = 2
@@ -621,9 +622,10 @@ def train(ppo: PPOConfig, obs: str = "privileged", seed: int = 0, out: str | Pat
 
     T, N = ppo.n_steps, ppo.n_envs
     batch = T * N
-    buf_bev = torch.zeros((T, N, C, H, W), dtype=torch.uint8)
     if ppo.channels_last:   # (T, N, C, H, W) over channels-last memory: minibatches come out so
         buf_bev = torch.zeros((T, N, H, W, C), dtype=torch.uint8).permute(0, 1, 4, 2, 3)
+    else:
+        buf_bev = torch.zeros((T, N, C, H, W), dtype=torch.uint8)
     buf_meas = torch.zeros((T, N, M))
     buf_x = torch.zeros((T, N, 2))
     buf_logp = torch.zeros((T, N))
