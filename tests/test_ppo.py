@@ -251,6 +251,13 @@ def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():
         parse_hyperparameters(["bc_stpes=1"])
     with pytest.raises(BevkitError, match="'bc_steps' needs a int, got 'many'"):
         get_ppo_config("cpu", bc_steps="many")
+    # booleans by their words: bool("false") is True, so "false" must not be read that way
+    assert get_ppo_config("cpu", **parse_hyperparameters(["channels_last=false"])).channels_last \
+        is False
+    assert get_ppo_config("cpu", select_best="True", channels_last="0").select_best is True
+    assert get_ppo_config("cpu", channels_last=False).channels_last is False
+    with pytest.raises(BevkitError, match="'channels_last' needs a bool, got 'maybe'"):
+        get_ppo_config("cpu", channels_last="maybe")
 
 
 def test_cli_train_ppo_with_a_bad_hp_exits_2_and_writes_nothing(tmp_path, capsys):

@@ -177,9 +177,11 @@ def get_ppo_config(preset: str, **changes) -> PPOConfig:
                     v = tuple(x for x in v.split(",") if x) if isinstance(v, str) else tuple(v)
                 elif kind is int and isinstance(v, str):
                     v = int(float(v)) if float(v).is_integer() else int(v)   # 48e3 is fine
+                elif kind is bool and isinstance(v, str):   # bool("false") would be True
+                    v = {"true": True, "1": True, "false": False, "0": False}[v.lower()]
                 else:
                     v = kind(v)
-            except ValueError:
+            except (ValueError, KeyError):
                 raise BevkitError(f"PPO setting '{k}' needs a {kind.__name__}, got '{v}'") from None
             setattr(cfg, k, v)
     return cfg
