@@ -99,6 +99,19 @@ def _tiny() -> Config:
 PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
 
 
+BOOL_WORDS = {"1": True, "true": True, "yes": True, "on": True,
+              "0": False, "false": False, "no": False, "off": False}
+
+
+def parse_bool(text: str) -> bool:
+    """A boolean written as a word (``BOOL_WORDS``, any case); ValueError for any other word.
+    bool(text) would not do: bool("false") is True."""
+    try:
+        return BOOL_WORDS[text.lower()]
+    except KeyError:
+        raise ValueError(f"not a boolean: {text!r}") from None
+
+
 def _from_value(tp: Any, value: Any, where: str) -> Any:
     """Convert a JSON value (or a command-line string) to the annotated type."""
     origin = typing.get_origin(tp)
@@ -122,11 +135,11 @@ def _from_value(tp: Any, value: Any, where: str) -> Any:
         return [_from_value(arg, v, where) for v in value]
     if tp is bool:
         if isinstance(value, str):
-            if value.lower() in ("1", "true", "yes", "on"):
-                return True
-            if value.lower() in ("0", "false", "no", "off"):
-                return False
-            raise BevkitError(f"config: '{where}' must be true or false, got {value!r}")
+            try:
+                return parse_bool(value)
+            except ValueError:
+                raise BevkitError(
+                    f"config: '{where}' must be true or false, got {value!r}") from None
         return bool(value)
     if tp in (int, float, str):
         try:

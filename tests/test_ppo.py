@@ -256,6 +256,7 @@ def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():
         is False
     assert get_ppo_config("cpu", select_best="True", channels_last="0").select_best is True
     assert get_ppo_config("cpu", channels_last=False).channels_last is False
+    assert get_ppo_config("cpu", channels_last="off").channels_last is False   # config's words
     with pytest.raises(BevkitError, match="'channels_last' needs a bool, got 'maybe'"):
         get_ppo_config("cpu", channels_last="maybe")
 

@@ -80,6 +80,7 @@ from torch.distributions import Beta, kl_divergence
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from bevkit import BevkitError
+from bevkit.config import parse_bool
 from bevkit.models.roach_policy import RoachPolicy, default_layout, log_prob_x
 from bevkit.train.runlock import claim, one_trainer_per_run
 from bevkit.train.stack_buffer import StackBuffer
@@ -177,11 +178,11 @@ def get_ppo_config(preset: str, **changes) -> PPOConfig:
                     v = tuple(x for x in v.split(",") if x) if isinstance(v, str) else tuple(v)
                 elif kind is int and isinstance(v, str):
                     v = int(float(v)) if float(v).is_integer() else int(v)   # 48e3 is fine
-                elif kind is bool and isinstance(v, str):   # bool("false") would be True
-                    v = {"true": True, "1": True, "false": False, "0": False}[v.lower()]
+                elif kind is bool and isinstance(v, str):
+                    v = parse_bool(v)
                 else:
                     v = kind(v)
-            except (ValueError, KeyError):
+            except ValueError:
                 raise BevkitError(f"PPO setting '{k}' needs a {kind.__name__}, got '{v}'") from None
             setattr(cfg, k, v)
     return cfg
