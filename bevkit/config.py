@@ -112,43 +112,47 @@ def parse_bool(text: str) -> bool:
         raise ValueError(f"not a boolean: {text!r}") from None
 
 
-def _from_value(tp: Any, value: Any, where: str) -> Any:
-    """Convert a JSON value (or a command-line string) to the annotated type."""
+def convert_value(tp: Any, value: Any, where: str, what: str = "config") -> Any:
+    """Convert a JSON value (or a command-line string) to the annotated type. A refusal reads
+    "``what``: '``where``' must be ...". An int may be written as an integral float ("48e3")."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise BevkitError(f"config: '{where}' must be an object, got {value!r}")
+            raise BevkitError(f"{what}: '{where}' must be an object, got {value!r}")
         return _dataclass_from_dict(tp, value, where)
     if origin is tuple:
         if isinstance(value, str):
             value = [v for v in value.split(",") if v]
         args = typing.get_args(tp)
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_from_value(args[0], v, where) for v in value)
+            return tuple(convert_value(args[0], v, where, what) for v in value)
         if len(value) != len(args):
-            raise BevkitError(f"config: '{where}' needs {len(args)} values, got {value!r}")
-        return tuple(_from_value(a, v, where) for a, v in zip(args, value))
+            raise BevkitError(f"{what}: '{where}' needs {len(args)} values, got {value!r}")
+        return tuple(convert_value(a, v, where, what) for a, v in zip(args, value))
     if origin is list:
         if isinstance(value, str):
             value = [v for v in value.split(",") if v]
         (arg,) = typing.get_args(tp)
-        return [_from_value(arg, v, where) for v in value]
+        return [convert_value(arg, v, where, what) for v in value]
     if tp is bool:
         if isinstance(value, str):
             try:
                 return parse_bool(value)
             except ValueError:
                 raise BevkitError(
-                    f"config: '{where}' must be true or false, got {value!r}") from None
+                    f"{what}: '{where}' must be true or false, got {value!r}") from None
         return bool(value)
     if tp in (int, float, str):
         try:
-            if tp is int and isinstance(value, float) and not value.is_integer():
+            number = value
+            if tp is int and isinstance(value, str) and not value.strip().lstrip("+-").isdigit():
+                number = float(value)
+            if tp is int and isinstance(number, float) and not number.is_integer():
                 raise ValueError
-            return tp(value)
-        except (TypeError, ValueError):
+            return tp(number)
+        except (TypeError, ValueError, OverflowError):
             raise BevkitError(
-                f"config: '{where}' must be {tp.__name__}, got {value!r}") from None
+                f"{what}: '{where}' must be {tp.__name__}, got {value!r}") from None
     return value
 
 
@@ -160,7 +164,7 @@ def _dataclass_from_dict(cls: Any, data: dict, where: str = "") -> Any:
         raise BevkitError(
             f"config: unknown field(s) {sorted(unknown)} in '{where or 'config'}'; "
             f"known: {sorted(names)}")
-    kwargs = {k: _from_value(hints[k], v, f"{where}.{k}".strip(".")) for k, v in data.items()}
+    kwargs = {k: convert_value(hints[k], v, f"{where}.{k}".strip(".")) for k, v in data.items()}
     return cls(**kwargs)
 
 
@@ -208,7 +212,7 @@ def apply_override(cfg: Config, assignment: str) -> None:
         raise BevkitError(f"override '{path}': unknown field '{name}'; run bevkit config to "
                           "see the fields")
     tp = typing.get_type_hints(type(obj))[name]
-    setattr(obj, name, _from_value(tp, value, path))
+    setattr(obj, name, convert_value(tp, value, path))
 
 
 def get_config(preset: str = "cpu", overrides: list[str] | None = None) -> Config:

@@ -14,14 +14,16 @@ def test_presets_resolutions():
 
 def test_json_round_trip_and_overrides():
     cfg = get_config("cpu", ["sim.vehicles=20", "sim.route_length_m=300,900",
-                             "sim.gnss_sigma_m=0"])
+                             "sim.gnss_sigma_m=0", "sim.pedestrians=1.2e2"])
     assert cfg.sim.vehicles == 20 and cfg.sim.route_length_m == (300.0, 900.0)
+    assert cfg.sim.pedestrians == 120        # an int may be written as an integral float
     back = load_json(cfg.to_json())
     assert back == cfg
 
 
 @pytest.mark.parametrize("bad,msg", [
-    ("sim.vehicles=many", "must be int"), ("sim.nope=1", "unknown field"),
+    ("sim.vehicles=many", "must be int"), ("sim.vehicles=2.5", "must be int, got '2.5'"),
+    ("sim.vehicles=1e999", "must be int"), ("sim.nope=1", "unknown field"),
     ("nosection.x=1", "no section"), ("novalue", "expects SECTION.FIELD=VALUE"),
     ("sim.vehicles=", "got 'sim.vehicles='"), ("=3", "e.g. sim.vehicles=20")])
 def test_bad_overrides_are_clear(bad, msg):

@@ -249,7 +249,7 @@ def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():
         parse_hyperparameters(["bc_steps"])
     with pytest.raises(BevkitError, match="unknown PPO hyper-parameter 'bc_stpes'"):
         parse_hyperparameters(["bc_stpes=1"])
-    with pytest.raises(BevkitError, match="'bc_steps' needs a int, got 'many'"):
+    with pytest.raises(BevkitError, match="PPO setting: 'bc_steps' must be int, got 'many'"):
         get_ppo_config("cpu", bc_steps="many")
     # booleans by their words: bool("false") is True, so "false" must not be read that way
     assert get_ppo_config("cpu", **parse_hyperparameters(["channels_last=false"])).channels_last \
@@ -257,7 +257,8 @@ def test_hyperparameter_overrides_are_typed_and_bad_ones_refused():
     assert get_ppo_config("cpu", select_best="True", channels_last="0").select_best is True
     assert get_ppo_config("cpu", channels_last=False).channels_last is False
     assert get_ppo_config("cpu", channels_last="off").channels_last is False   # config's words
-    with pytest.raises(BevkitError, match="'channels_last' needs a bool, got 'maybe'"):
+    with pytest.raises(BevkitError,
+                       match="PPO setting: 'channels_last' must be true or false, got 'maybe'"):
         get_ppo_config("cpu", channels_last="maybe")
 
 

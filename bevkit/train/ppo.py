@@ -71,6 +71,7 @@ import json
 import math
 import os
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,7 +81,7 @@ from torch.distributions import Beta, kl_divergence
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from bevkit import BevkitError
-from bevkit.config import parse_bool
+from bevkit.config import convert_value
 from bevkit.models.roach_policy import RoachPolicy, default_layout, log_prob_x
 from bevkit.train.runlock import claim, one_trainer_per_run
 from bevkit.train.stack_buffer import StackBuffer
@@ -124,8 +125,8 @@ class PPOConfig:
     eval_episodes: int = 2
     eval_steps: int = 600
     eval_workers: int = 1             # processes for each held-out check (same scores)
-    towns: tuple = ()                 # () = all six
-    env_overrides: tuple = ()         # simulator config overrides for training
+    towns: tuple[str, ...] = ()       # () = all six
+    env_overrides: tuple[str, ...] = ()  # simulator config overrides for training
     # imitation warm start (DAgger on the autopilot), 0 steps = none (ROACH has none)
     bc_steps: int = 0                 # environment steps over all DAgger rounds
     bc_rounds: int = 3                # round r executes the expert's action with prob bc_beta^r
@@ -168,23 +169,12 @@ def get_ppo_config(preset: str, **changes) -> PPOConfig:
     if preset not in PRESETS:
         raise BevkitError(f"unknown PPO preset '{preset}'; choose one of {sorted(PRESETS)}")
     cfg = dataclasses.replace(PRESETS[preset])
+    types = typing.get_type_hints(PPOConfig)
     for k, v in changes.items():
         if v is not None:
-            if not hasattr(cfg, k):
+            if k not in types:
                 raise BevkitError(f"unknown PPO setting '{k}'")
-            kind = type(getattr(cfg, k))
-            try:
-                if kind is tuple:
-                    v = tuple(x for x in v.split(",") if x) if isinstance(v, str) else tuple(v)
-                elif kind is int and isinstance(v, str):
-                    v = int(float(v)) if float(v).is_integer() else int(v)   # 48e3 is fine
-                elif kind is bool and isinstance(v, str):
-                    v = parse_bool(v)
-                else:
-                    v = kind(v)
-            except ValueError:
-                raise BevkitError(f"PPO setting '{k}' needs a {kind.__name__}, got '{v}'") from None
-            setattr(cfg, k, v)
+            setattr(cfg, k, convert_value(types[k], v, k, what="PPO setting"))
     return cfg
 
 
