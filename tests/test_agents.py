@@ -35,3 +35,22 @@ def test_the_tables_agents_are_shipped():
     names = set(available())
     for s in (0, 1, 2):
         assert {f"roach-cpu-s{s}", f"roach-cpu-s{s}-warmstart"} <= names
+
+
+@pytest.mark.parametrize("seed", (0, 1, 2))
+def test_bc10_agents_are_ppo_from_the_shipped_warm_start_of_their_seed(seed):
+    """roach-bc10-cpu-sS (reports/cpu/roach.md, session 33) are the PPO of roach-cpu-sS run
+    again from the same warm start with the imitation weight 10 instead of 1. Fields added to
+    the configs since session 4 are only in the newer agent."""
+    meta = load_agent(f"roach-bc10-cpu-s{seed}").meta
+    reference = load_agent(f"roach-cpu-s{seed}").meta
+    assert meta["init"]["source"] == f"roach-cpu-s{seed}-warmstart" and meta["seed"] == seed
+    assert (meta["ppo"]["bc_coef"], reference["ppo"]["bc_coef"]) == (10.0, 1.0)
+    differ = {k for k, v in reference["ppo"].items() if meta["ppo"][k] != v}
+    assert differ == {"bc_coef", "bc_steps", "max_minutes"}   # the warm start is loaded, not redone
+
+    def same_where_both_have(new, old):
+        return all(same_where_both_have(new[k], v) if isinstance(v, dict) else new[k] == v
+                   for k, v in old.items())
+    assert same_where_both_have(meta["env_config"], reference["env_config"])
+    assert meta["obs"] == reference["obs"] == "privileged"
