@@ -144,7 +144,7 @@ def convert_value(tp: Any, value: Any, where: str, what: str = "config") -> Any:
         return bool(value)
     if tp in (int, float, str):
         try:
-            number = value
+            number = value      # plain digits go straight to int(): a float would round them
             if tp is int and isinstance(value, str) and not value.strip().lstrip("+-").isdigit():
                 number = float(value)
             if tp is int and isinstance(number, float) and not number.is_integer():
