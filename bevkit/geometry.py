@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 BEV_AREA_M = 38.4          # side of the BEV square
 BEV_BEHIND_M = 8.0         # metres of view behind the ego reference point
@@ -36,6 +37,13 @@ def wrap_angle(a):
     w = (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
     # just below -pi the modulo rounds up to exactly 2 pi, which would give +pi
     return w - 2 * np.pi * (w >= np.pi)
+
+
+@njit(cache=True)
+def wrap_angle_scalar(a: float) -> float:
+    """`wrap_angle` of one number, compiled (for numba kernels), with the same arithmetic."""
+    w = (a + math.pi) % (2 * math.pi) - math.pi
+    return w - 2 * math.pi if w >= math.pi else w - 0.0
 
 
 def rot2(yaw: float) -> np.ndarray:
@@ -137,36 +145,65 @@ class GeoOrigin:
 
 
 def box_corners(xy, yaw, length, width) -> np.ndarray:
-    """Corners (N,4,2) of oriented boxes: front-left, front-right, rear-right, rear-left."""
+    """Corners (N,4,2) of oriented boxes: front-left, front-right, rear-right, rear-left.
+    Each argument is one value or one per box (one yaw for many centres, say)."""
     xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
-    yaw = np.atleast_1d(np.asarray(yaw, dtype=np.float64))
-    hl = np.atleast_1d(np.asarray(length, dtype=np.float64)) / 2
-    hw = np.atleast_1d(np.asarray(width, dtype=np.float64)) / 2
-    c, s = np.cos(yaw), np.sin(yaw)
-    # the same arithmetic as stacking [hl, hl, -hl, -hl] etc., with fewer small-array calls
-    # (this runs several times per world step)
-    lx = hl[:, None] * _SIGN_L
-    ly = hw[:, None] * _SIGN_W
-    x = xy[:, None, 0] + c[:, None] * lx - s[:, None] * ly
-    y = xy[:, None, 1] + s[:, None] * lx + c[:, None] * ly
-    out = np.empty(x.shape + (2,))
-    out[..., 0] = x
-    out[..., 1] = y
+    yaw, length, width = (np.atleast_1d(np.asarray(v, dtype=np.float64))
+                          for v in (yaw, length, width))
+    n = max(len(xy), len(yaw), len(length), len(width))
+    if any(len(v) not in (1, n) for v in (xy, yaw, length, width)):
+        raise ValueError(f"box_corners: {len(xy)} centres, {len(yaw)} yaws, {len(length)} "
+                         f"lengths and {len(width)} widths do not match (give 1 or {n} of each)")
+    out = np.empty((n, 4, 2))
+    box_corners_into(out, xy, yaw, length, width)
     return out
 
 
-_SIGN_L = np.array([1.0, 1.0, -1.0, -1.0])
-_SIGN_W = np.array([1.0, -1.0, -1.0, 1.0])
+_SIGN_L = (1.0, 1.0, -1.0, -1.0)
+_SIGN_W = (1.0, -1.0, -1.0, 1.0)
+
+
+@njit(cache=True)
+def box_corners_into(out, xy, yaw, length, width):
+    for i in range(len(out)):
+        # an argument with one row serves every box
+        x, y = xy[min(i, len(xy) - 1), 0], xy[min(i, len(xy) - 1), 1]
+        a = yaw[min(i, len(yaw) - 1)]
+        hl, hw = length[min(i, len(length) - 1)] / 2, width[min(i, len(width) - 1)] / 2
+        c, s = math.cos(a), math.sin(a)
+        for k in range(4):
+            lx, ly = hl * _SIGN_L[k], hw * _SIGN_W[k]
+            out[i, k, 0] = x + c * lx - s * ly
+            out[i, k, 1] = y + s * lx + c * ly
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Separating-axis test for pairs of convex quads a[i], b[i] (N,4,2) -> (N,) bool."""
-    # two independent edge normals per box, (N,4,2): edges 0->1 and 1->2 of a, then of b
-    ax = np.empty((len(a), 4, 2))
-    for q, k in ((a, 0), (b, 2)):
-        ax[:, k:k + 2, 0] = -(q[:, 1:3, 1] - q[:, 0:2, 1])
-        ax[:, k:k + 2, 1] = q[:, 1:3, 0] - q[:, 0:2, 0]
-    pa = np.einsum("nkd,njd->nkj", ax, a)
-    pb = np.einsum("nkd,njd->nkj", ax, b)
-    sep = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-    return ~sep.any(-1)
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return _boxes_overlap(a.reshape(-1, 4, 2), b.reshape(-1, 4, 2))
+
+
+@njit(cache=True)
+def _boxes_overlap(a, b):
+    out = np.empty(len(a), np.bool_)
+    for i in range(len(a)):
+        out[i] = quads_overlap(a[i], b[i])
+    return out
+
+
+@njit(cache=True)
+def quads_overlap(a, b) -> bool:
+    """Separating-axis test of two convex quads (4, 2): the normals of edges 0->1 and 1->2 of
+    each quad are the candidate axes (a quad's opposite edges are parallel)."""
+    for q in (a, b):
+        for k in range(2):
+            nx, ny = -(q[k + 1, 1] - q[k, 1]), q[k + 1, 0] - q[k, 0]
+            a_lo, a_hi, b_lo, b_hi = np.inf, -np.inf, np.inf, -np.inf
+            for j in range(4):
+                pa = nx * a[j, 0] + ny * a[j, 1]
+                pb = nx * b[j, 0] + ny * b[j, 1]
+                a_lo, a_hi = min(a_lo, pa), max(a_hi, pa)
+                b_lo, b_hi = min(b_lo, pb), max(b_hi, pb)
+            if a_hi < b_lo or b_hi < a_lo:
+                return False
+    return True

@@ -84,3 +84,36 @@ def test_box_overlap():
     b = box_corners([[3.9, 0.0], [4.1, 0.0], [0.0, 3.0]], [0.0, 0.0, 0.3], [4.0] * 3, [2.0] * 3)
     hit = boxes_overlap(np.repeat(a, 3, 0), b)
     assert hit.tolist() == [True, False, False]
+
+
+def test_box_corners_match_the_rotation_formula_bit_for_bit():
+    rng = np.random.default_rng(3)
+    xy, yaw = rng.normal(0, 50, (40, 2)), rng.uniform(-4, 4, 40)
+    length, width = rng.uniform(0.5, 9, 40), rng.uniform(0.5, 3, 40)
+    got = box_corners(xy, yaw, length, width)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    lx = (length / 2)[:, None] * np.array([1.0, 1.0, -1.0, -1.0])
+    ly = (width / 2)[:, None] * np.array([1.0, -1.0, -1.0, 1.0])
+    assert np.array_equal(got[..., 0], xy[:, None, 0] + c * lx - s * ly)
+    assert np.array_equal(got[..., 1], xy[:, None, 1] + s * lx + c * ly)
+    # one value serves every box; mismatched counts are refused
+    one = box_corners(xy, 0.5, 4.0, 2.0)
+    assert np.array_equal(one, box_corners(xy, [0.5] * 40, [4.0] * 40, [2.0] * 40))
+    with pytest.raises(ValueError, match="do not match"):
+        box_corners(xy, yaw[:3], length, width)
+
+
+def test_box_overlap_agrees_with_opencv_convex_intersection():
+    import cv2
+    rng = np.random.default_rng(4)
+    n = 400
+    a = box_corners(rng.uniform(-6, 6, (n, 2)), rng.uniform(-4, 4, n), rng.uniform(1, 6, n),
+                    rng.uniform(0.5, 2.5, n))
+    b = box_corners(rng.uniform(-6, 6, (n, 2)), rng.uniform(-4, 4, n), rng.uniform(1, 6, n),
+                    rng.uniform(0.5, 2.5, n))
+    area = np.array([cv2.intersectConvexConvex(a[k].astype(np.float32),
+                                               b[k].astype(np.float32))[0] for k in range(n)])
+    clear = (area > 1e-3) | (area == 0)   # float32 slivers aside
+    hit = boxes_overlap(a, b)
+    assert 50 < hit.sum() < n - 50
+    assert np.array_equal(hit[clear], area[clear] > 0)

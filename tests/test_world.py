@@ -265,3 +265,49 @@ def test_no_building_stands_on_a_light_pole():
                 d = cv2.pointPolygonTest(box, (float(lt.pole_xy[0]), float(lt.pole_xy[1])), True)
                 assert d <= -POLE_CLEARANCE_M + 1e-6, \
                     f"{name} light {li}: a building {-d:.2f} m from its pole"
+
+
+def _near_reference(T, xy, radius, cand):
+    """`LaneTable.near` in plain numpy over the same candidate samples: each lane's nearest
+    candidate (first on ties), projected on its sample's heading."""
+    d = xy - T.pts[cand]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    lanes = T.lane_of_sample[cand]
+    order = np.lexsort((dist, lanes))
+    first = order[np.r_[True, lanes[order][1:] != lanes[order][:-1]]]
+    first = first[dist[first] < radius + 0.5]
+    hd = T.heading[cand[first]]
+    along = d[first, 0] * np.cos(hd) + d[first, 1] * np.sin(hd)
+    lateral = np.cos(hd) * d[first, 1] - np.sin(hd) * d[first, 0]
+    s = np.clip(T.s[cand[first]] + along, 0, T.length[lanes[first]])
+    keep = np.abs(lateral) < radius
+    return lanes[first][keep], s[keep], lateral[keep]
+
+
+def test_lane_index_queries_match_numpy_references_bit_for_bit():
+    from bevkit.geometry import wrap_angle
+    T = get_town("Town03").lanes
+    rng = np.random.default_rng(5)
+    k = rng.integers(0, len(T.pts), 200)
+    pts = T.pts[k] + rng.normal(0, 2.0, (200, 2))
+    heading = rng.uniform(-np.pi, np.pi, 200)
+    for p, h, radius in zip(pts, heading, rng.choice([2.5, 6.0, 11.0], 200)):
+        cand = T._candidates(p, max(1, int(np.ceil(radius / 8.0))))
+        for got, want in zip(T.near(p, radius), _near_reference(T, p, radius, cand)):
+            assert np.array_equal(got, want)
+        # localise: the lane of least |lateral| + distance past its ends + heading error
+        cand = T._candidates(p, 1)
+        d = p - T.pts[cand]
+        best = {}
+        for j in np.argsort(np.hypot(d[:, 0], d[:, 1]), kind="stable"):
+            best.setdefault(int(T.lane_of_sample[cand[j]]), j)
+        rows = []
+        for lane in sorted(best):
+            i = cand[best[lane]]
+            c, sn = np.cos(T.heading[i]), np.sin(T.heading[i])
+            dx, dy = d[best[lane]]
+            lat, s = c * dy - sn * dx, np.clip(T.s[i] + (dx * c + dy * sn), -1e9, 1e9)
+            metric = (abs(lat) + max(s - T.length[lane], 0.0) + max(-s, 0.0)
+                      + abs(float(wrap_angle(h - T.heading[i]))))
+            rows.append((lane, s, lat, metric))
+        assert T.localise(p, h) == rows[int(np.argmin([r[3] for r in rows]))]

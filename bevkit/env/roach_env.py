@@ -41,6 +41,7 @@ import math
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from numba import njit
 
 from bevkit import BevkitError
 from bevkit.config import Config, get_config
@@ -123,18 +124,31 @@ def _obstacle_distance(world, s_ego: float, xy: np.ndarray, corridor: float) -> 
     ahead = pts[i0: i0 + LOOKAHEAD_M + 1]
     if len(ahead) < 2:
         return math.inf
-    d_ego = ((xy - world.ego.position) ** 2).sum(-1)
-    near = xy[d_ego < (LOOKAHEAD_M + corridor + 2) ** 2]
-    if len(near) == 0:
-        return math.inf
-    d2 = ((near[:, None, :] - ahead[None, :, :]) ** 2).sum(-1)   # (n, K)
-    j = d2.argmin(1)
-    ok = d2[np.arange(len(near)), j] < corridor ** 2
-    if not ok.any():
-        return math.inf
-    along = (i0 + j[ok]) - s_ego
-    along = along[along > 0]
-    return float(along.min()) if along.size else math.inf
+    ego = world.ego.position
+    return _nearest_ahead(np.asarray(xy, np.float64), float(ego[0]), float(ego[1]), ahead, i0,
+                          float(s_ego), (LOOKAHEAD_M + corridor + 2) ** 2, corridor ** 2)
+
+
+@njit(cache=True)
+def _nearest_ahead(xy, ego_x, ego_y, ahead, i0, s_ego, reach2, corridor2):
+    """`_obstacle_distance`'s search: each obstacle within sqrt(reach2) of the ego is placed at
+    its nearest route point of `ahead` (the first on ties; route points are 1 m apart from
+    index i0), and counts when that point is within sqrt(corridor2) of it and ahead of s_ego."""
+    best = math.inf
+    for k in range(len(xy)):
+        dx, dy = xy[k, 0] - ego_x, xy[k, 1] - ego_y
+        if not dx * dx + dy * dy < reach2:
+            continue
+        j_min, d_min = 0, math.inf
+        for j in range(len(ahead)):
+            ex, ey = xy[k, 0] - ahead[j, 0], xy[k, 1] - ahead[j, 1]
+            d = ex * ex + ey * ey
+            if d < d_min:
+                j_min, d_min = j, d
+        along = (i0 + j_min) - s_ego
+        if d_min < corridor2 and 0 < along < best:
+            best = along
+    return best
 
 
 def light_distance(world, s_ego: float) -> float:

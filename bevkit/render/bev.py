@@ -49,6 +49,7 @@ from collections import deque
 
 import cv2
 import numpy as np
+from numba import njit
 
 from bevkit.geometry import BevGrid, box_corners
 from bevkit.sim.state import Snapshot
@@ -93,89 +94,68 @@ def _apply(affine: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ affine[:, :2].T + affine[:, 2]
 
 
-_NEXT_VERTEX: dict[int, np.ndarray] = {}
-
-
-def _next_vertex(k: int) -> np.ndarray:
-    """[1, 2, ..., k-1, 0], cached (np.roll costs more than the rest of `_edges`)."""
-    nxt = _NEXT_VERTEX.get(k)
-    if nxt is None:
-        nxt = _NEXT_VERTEX[k] = np.roll(np.arange(k), -1)
-    return nxt
-
-
-def _edges(polys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Polygons -> edge starts, ends (E,2) and polygon ids. `polys` is an (N,K,2) array or a
-    list of such arrays and of single (K,2) polygons; ids count polygons in that order."""
+def _polygon_table(polys) -> tuple[np.ndarray, np.ndarray]:
+    """Polygons -> their vertices (V, 2) float64 one after another, and where each polygon's
+    run starts (P + 1,). `polys` is an (N,K,2) array or a list of such arrays and of single
+    (K,2) polygons; polygons are numbered in that order."""
     if isinstance(polys, np.ndarray):
         polys = [polys]
     groups = [np.asarray(g, np.float64) for g in polys if len(g)]
     groups = [g[None] if g.ndim == 2 else g for g in groups]
     if not groups:
-        z = np.zeros((0, 2))
-        return z, z, np.zeros(0, np.int64)
-    a, b, pid, base = [], [], [], 0
-    for g in groups:
-        n, k = g.shape[:2]
-        nxt = _next_vertex(k)
-        a.append(g.reshape(-1, 2))
-        b.append(g[:, nxt].reshape(-1, 2))
-        pid.append(np.repeat(np.arange(base, base + n), k))
-        base += n
-    if len(groups) == 1:
-        return a[0], b[0], pid[0]
-    return np.concatenate(a), np.concatenate(b), np.concatenate(pid)
+        return np.zeros((0, 2)), np.zeros(1, np.int64)
+    sizes = np.concatenate([np.full(g.shape[0], g.shape[1], np.int64) for g in groups])
+    starts = np.zeros(len(sizes) + 1, np.int64)
+    np.cumsum(sizes, out=starts[1:])
+    verts = groups[0].reshape(-1, 2) if len(groups) == 1 else np.concatenate(
+        [g.reshape(-1, 2) for g in groups])
+    return verts, starts
 
 
-def _spans(a: np.ndarray, b: np.ndarray, pid: np.ndarray, h: int, w: int):
-    """Even-odd scanline fill of polygons given by their edges, at pixel centres.
-
-    A pixel (column c, row r) is inside when its centre is, with half-open ties
+@njit(cache=True)
+def _scanline_fill(out, verts, starts, layer, value):
+    """Even-odd scanline fill of each polygon at pixel centres into ``out[layer[p]]`` (out is
+    (L, H, W)). A pixel (column c, row r) is inside when its centre is, with half-open ties
     (x0 <= c < x1, y0 <= r < y1): areas are preserved and a shared edge belongs to one side.
-    Returns (polygon id, row, first column, last column) of each non-empty span in the image.
-    """
-    ay, by = a[:, 1], b[:, 1]
-    r_lo = np.clip(np.ceil(np.minimum(ay, by)), 0, h).astype(np.int64)
-    r_hi = np.clip(np.ceil(np.maximum(ay, by)), 0, h).astype(np.int64)
-    n = np.maximum(r_hi - r_lo, 0)
-    total = int(n.sum())
-    if total == 0:
-        z = np.zeros(0, np.int64)
-        return z, z, z, z
-    e = np.repeat(np.arange(len(n)), n)
-    start = np.cumsum(n) - n
-    r = r_lo[e] + (np.arange(total) - start[e])
-    dy = (by - ay)[e]
-    x = a[e, 0] + (r - ay[e]) * (b[e, 0] - a[e, 0]) / dy
-    p = pid[e]
-    order = np.lexsort((x, r, p))
-    x, r, p = x[order], r[order], p[order]
-    x0, x1, r, p = x[0::2], x[1::2], r[0::2], p[0::2]
-    c0 = np.ceil(x0).astype(np.int64)
-    c1 = np.ceil(x1).astype(np.int64) - 1
-    keep = (c0 <= c1) & (c1 >= 0) & (c0 < w)
-    return p[keep], r[keep], np.maximum(c0[keep], 0), np.minimum(c1[keep], w - 1)
-
-
-def _span_index(r: np.ndarray, c0: np.ndarray, c1: np.ndarray, w: int,
-                base: np.ndarray | int = 0) -> np.ndarray:
-    """Flat indices of the pixels of row spans (r, c0..c1) in a (.., H, W) array; `base` is
-    added per span (e.g. layer * H * W)."""
-    n = c1 - c0 + 1
-    total = int(n.sum())
-    start = np.repeat(base + r * w + c0 - (np.cumsum(n) - n), n)
-    return start + np.arange(total)
+    Edge k of a polygon runs from its vertex k to vertex k+1 (the last one back to the first);
+    it crosses row r when ceil(min y) <= r < ceil(max y), at x = x_a + (r - y_a)(x_b - x_a) /
+    (y_b - y_a); the crossings of a row, sorted, pair up into spans [ceil(x0), ceil(x1) - 1]."""
+    h, w = out.shape[1], out.shape[2]
+    xs = np.empty(verts.shape[0])
+    for p in range(len(starts) - 1):
+        v0, v1 = starts[p], starts[p + 1]
+        lo, hi = h, 0
+        for k in range(v0, v1):
+            ya, yb = verts[k, 1], verts[v0 + (k + 1 - v0) % (v1 - v0), 1]
+            lo = min(lo, int(min(max(math.ceil(min(ya, yb)), 0.0), h)))
+            hi = max(hi, int(min(max(math.ceil(max(ya, yb)), 0.0), h)))
+        img = out[layer[p]]
+        for r in range(lo, hi):
+            n = 0
+            for k in range(v0, v1):
+                j = v0 + (k + 1 - v0) % (v1 - v0)
+                ya, yb = verts[k, 1], verts[j, 1]
+                if math.ceil(min(ya, yb)) <= r < math.ceil(max(ya, yb)):
+                    x = verts[k, 0] + (r - ya) * (verts[j, 0] - verts[k, 0]) / (yb - ya)
+                    i = n  # insertion sort: a row crosses a handful of edges
+                    while i > 0 and xs[i - 1] > x:
+                        xs[i] = xs[i - 1]
+                        i -= 1
+                    xs[i] = x
+                    n += 1
+            for i in range(0, n - 1, 2):
+                c0 = int(math.ceil(xs[i]))
+                c1 = int(math.ceil(xs[i + 1])) - 1
+                if c0 <= c1 and c1 >= 0 and c0 < w:
+                    img[r, max(c0, 0):min(c1, w - 1) + 1] = value
 
 
 def fill_polygons(img: np.ndarray, polys, value=1) -> None:
     """Fill polygons (pixel coordinates) into a 2-D image by the exact pixel-centre rule
     (each polygon even-odd on its own; polygons are OR-ed, unlike one cv2.fillPoly call)."""
-    a, b, pid = _edges(polys)
-    _, r, c0, c1 = _spans(a, b, pid, img.shape[0], img.shape[1])
-    if len(r):
-        if not img.flags.c_contiguous:
-            raise ValueError("fill_polygons needs a C-contiguous image")
-        img.reshape(-1)[_span_index(r, c0, c1, img.shape[1])] = value
+    verts, starts = _polygon_table(polys)
+    if len(verts):
+        _scanline_fill(img[None], verts, starts, np.zeros(len(starts) - 1, np.int64), value)
 
 
 def _box_corners_px(affine, xy, yaw, half_l, half_w) -> np.ndarray:
@@ -391,10 +371,8 @@ class BevRenderer:
         self._static.draw(out, A)
         groups = self.shapes(snap, A)
         if groups:
-            a, b, pid = _edges([g for g, _ in groups])
-            p, r, c0, c1 = _spans(a, b, pid, n, n)
-            lay = np.concatenate([li for _, li in groups])[p]
-            out.reshape(-1)[_span_index(r, c0, c1, n, lay * (n * n))] = 1
+            verts, starts = _polygon_table([g for g, _ in groups])
+            _scanline_fill(out, verts, starts, np.concatenate([li for _, li in groups]), 1)
         return out.view(bool)
 
     __call__ = layers

@@ -16,8 +16,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
-from bevkit.geometry import box_corners, boxes_overlap, wrap_angle
+from bevkit.geometry import box_corners_into, box_corners, quads_overlap, wrap_angle
 from bevkit.sim.town import RED, Town
 
 DEDUP_S = 5.0
@@ -89,25 +90,14 @@ class InfractionMonitor:
               route_lanes_allowed, dist_to_route, ego_lane, waiting) -> list[dict]:
         town = self.town
         events = []
-        ego = None   # the ego's corners, made when something is near enough to hit
-        # collisions
         for kind, oxy, oyaw, olen, owid in (
                 ("collision_vehicle", traffic.xy, traffic.yaw, traffic.length, traffic.width),
                 ("collision_pedestrian", peds.xy, peds.yaw, peds.size[:, 0] * PED_SCALE,
                  peds.size[:, 1] * PED_SCALE),
                 ("collision_static", self.static[:, :2], self.static[:, 4], self.static[:, 2],
                  self.static[:, 3])):
-            if len(oxy) == 0:
-                continue
-            d = np.hypot(oxy[:, 0] - xy[0], oxy[:, 1] - xy[1])
-            near = np.flatnonzero(d < (np.hypot(olen, owid) + math.hypot(length, width)) / 2)
-            if near.size == 0:
-                continue
-            if ego is None:
-                ego = box_corners(xy, yaw, length, width)
-            oc = box_corners(oxy[near], oyaw[near], olen[near], owid[near])
-            hit = near[boxes_overlap(np.repeat(ego, len(near), 0), oc)]
-            for k in hit:
+            for k in _boxes_hit(float(xy[0]), float(xy[1]), float(yaw), length, width,
+                                math.hypot(length, width), oxy, oyaw, olen, owid):
                 key = (kind, int(k))
                 if t - self.last_hit.get(key, -1e9) >= DEDUP_S:
                     events.append({"type": kind, "other": int(k), "t": round(t, 3)})
@@ -154,3 +144,25 @@ class InfractionMonitor:
             events.append({"type": "blocked", "t": round(t, 3)})
             self.still_s = 0.0
         return events
+
+
+@njit(cache=True)
+def _boxes_hit(x, y, yaw, length, width, diagonal, oxy, oyaw, olen, owid):
+    """Indices of the boxes (oxy, oyaw, olen, owid) that overlap the ego's box (x, y, yaw,
+    length, width; `diagonal` its diagonal); only those whose centre is nearer than half the
+    sum of both diagonals are tested."""
+    hits = [0 for _ in range(0)]   # an empty list of ints (numba types it from this)
+    ego, other = np.empty((1, 4, 2)), np.empty((1, 4, 2))
+    made = False
+    for k in range(len(oxy)):
+        if math.hypot(oxy[k, 0] - x, oxy[k, 1] - y) < (
+                math.hypot(olen[k], owid[k]) + diagonal) / 2:
+            if not made:
+                box_corners_into(ego, np.array([[x, y]]), np.array([yaw]), np.array([length]),
+                                  np.array([width]))
+                made = True
+            box_corners_into(other, oxy[k:k + 1], oyaw[k:k + 1], olen[k:k + 1],
+                              owid[k:k + 1])
+            if quads_overlap(ego[0], other[0]):
+                hits.append(k)
+    return hits

@@ -7,7 +7,10 @@ moves along its edge's polyline; at a node it picks another edge at random.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from bevkit.sim.town import RED, Town
 
@@ -78,23 +81,11 @@ class Pedestrians:
 
     def road_obstacles(self, reach: float = 2.6) -> tuple[np.ndarray, np.ndarray]:
         """(lane, s) of walkers on the road within `reach` of where their path crosses a lane."""
-        k = np.flatnonzero(self.on_road)
-        lo, hi = self._cross_start[self.edge[k]], self._cross_start[self.edge[k] + 1]
-        n = hi - lo
-        if n.sum() == 0:
-            return np.zeros(0, np.int64), np.zeros(0)
-        rows = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n) + np.arange(n.sum())
-        cross = self._cross_rows[rows]
-        near = np.abs(cross[:, 2] - np.repeat(self.pos[k], n)) < reach
-        return cross[near, 0].astype(np.int64), cross[near, 1]
+        return _near_crossings(self.edge, self.pos, self._cross_start, self._cross_rows, reach)
 
     def update_pose(self):
-        g = self.base[self.edge] + np.clip(self.pos, 0, self.edge_len[self.edge])
-        i = np.clip(np.searchsorted(self.cum, g, side="right") - 1, 0, len(self.cum) - 2)
-        w = np.clip((g - self.cum[i]) / np.maximum(self.cum[i + 1] - self.cum[i], 1e-9), 0, 1)
-        self.xy = self.pts[i] * (1 - w[:, None]) + self.pts[i + 1] * w[:, None]
-        d = self.pts[i + 1] - self.pts[i]
-        self.yaw = np.arctan2(d[:, 1], d[:, 0]) + np.where(self.dir > 0, 0.0, np.pi)
+        self.xy, self.yaw = _poses(self.base[self.edge], self.edge_len[self.edge], self.pos,
+                                   self.dir, self.cum, self.pts)
 
     @property
     def on_road(self) -> np.ndarray:
@@ -105,12 +96,8 @@ class Pedestrians:
         if vehicle_xy is not None and len(vehicle_xy):
             road = np.flatnonzero(self.on_road & (self.speed > 0))
             if road.size:  # walkers on the road do not walk into a car in front of them
-                d = vehicle_xy[None, :, :] - self.xy[road, None, :]
-                yaw = self.yaw[road, None]
-                ahead = d[..., 0] * np.cos(yaw) + d[..., 1] * np.sin(yaw)   # along the heading
-                near = (np.hypot(d[..., 0], d[..., 1]) < YIELD_M) & (ahead > 0)
                 speed = speed.copy()
-                speed[road[near.any(1)]] = 0.0
+                speed[road[_vehicle_in_front(self.xy, self.yaw, road, vehicle_xy)]] = 0.0
         self.pos = self.pos + self.dir * speed * dt
         done = np.flatnonzero((self.pos < 0) | (self.pos > self.edge_len[self.edge]))
         for k in done:
@@ -123,8 +110,7 @@ class Pedestrians:
         if wk.size:
             wk = wk[light_state[self.town.walk_edge_light[self.edge[wk]]] == RED]
         if wk.size and vehicle_xy is not None and len(vehicle_xy):
-            d = vehicle_xy[None, :, :] - self.xy[wk, None, :]
-            wk = wk[np.hypot(d[..., 0], d[..., 1]).min(1) > CROSSWALK_CLEAR_M]
+            wk = wk[_clear_of_vehicles(self.xy, wk, vehicle_xy, CROSSWALK_CLEAR_M)]
         self.speed[wk] = self.speed_pref[wk]
         self.update_pose()
 
@@ -154,3 +140,66 @@ class Pedestrians:
     def _clear(xy, vehicle_xy, radius) -> bool:
         return vehicle_xy is None or len(vehicle_xy) == 0 or bool(
             np.min(np.hypot(*(vehicle_xy - xy).T)) > radius)
+
+
+# per-step kernels (numba: a hundred walkers, where numpy's per-call overhead costs more than
+# the arithmetic)
+
+@njit(cache=True)
+def _poses(edge_base, edge_len, pos, direction, cum, pts):
+    """Position and heading of each walker at `pos` along its edge's polyline (edges laid end
+    to end in the global arc length `cum`); walking backwards turns the heading by pi."""
+    n = len(pos)
+    xy, yaw = np.empty((n, 2)), np.empty(n)
+    for k in range(n):
+        g = edge_base[k] + min(max(pos[k], 0.0), edge_len[k])
+        i = min(max(np.searchsorted(cum, g, side="right") - 1, 0), len(cum) - 2)
+        w = min(max((g - cum[i]) / max(cum[i + 1] - cum[i], 1e-9), 0.0), 1.0)
+        xy[k, 0] = pts[i, 0] * (1 - w) + pts[i + 1, 0] * w
+        xy[k, 1] = pts[i, 1] * (1 - w) + pts[i + 1, 1] * w
+        yaw[k] = math.atan2(pts[i + 1, 1] - pts[i, 1], pts[i + 1, 0] - pts[i, 0]) + (
+            0.0 if direction[k] > 0 else math.pi)
+    return xy, yaw
+
+
+@njit(cache=True)
+def _near_crossings(edge, pos, cross_start, cross_rows, reach):
+    """(lane, s) of every lane crossing (rows of `cross_rows`: lane, s on the lane, distance
+    along the edge) within `reach` of a walker's position on its edge, walker by walker.
+    Sidewalks have no rows, so only walkers on the road yield any."""
+    lane, s = [0 for _ in range(0)], [0.0 for _ in range(0)]   # empty, typed by numba
+    for k in range(len(edge)):
+        for r in range(cross_start[edge[k]], cross_start[edge[k] + 1]):
+            if abs(cross_rows[r, 2] - pos[k]) < reach:
+                lane.append(int(cross_rows[r, 0]))
+                s.append(cross_rows[r, 1])
+    return np.array(lane, np.int64), np.array(s, np.float64)
+
+
+@njit(cache=True)
+def _vehicle_in_front(xy, yaw, walkers, vehicle_xy):
+    """For each of `walkers`: is a vehicle closer than YIELD_M ahead of it (along its
+    heading)?"""
+    out = np.zeros(len(walkers), np.bool_)
+    for n in range(len(walkers)):
+        k = walkers[n]
+        c, s = math.cos(yaw[k]), math.sin(yaw[k])
+        for v in range(len(vehicle_xy)):
+            dx, dy = vehicle_xy[v, 0] - xy[k, 0], vehicle_xy[v, 1] - xy[k, 1]
+            if math.hypot(dx, dy) < YIELD_M and dx * c + dy * s > 0:
+                out[n] = True
+                break
+    return out
+
+
+@njit(cache=True)
+def _clear_of_vehicles(xy, walkers, vehicle_xy, radius):
+    """For each of `walkers`: is every vehicle farther than `radius`?"""
+    out = np.ones(len(walkers), np.bool_)
+    for n in range(len(walkers)):
+        k = walkers[n]
+        for v in range(len(vehicle_xy)):
+            if not math.hypot(vehicle_xy[v, 0] - xy[k, 0], vehicle_xy[v, 1] - xy[k, 1]) > radius:
+                out[n] = False
+                break
+    return out

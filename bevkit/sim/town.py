@@ -18,8 +18,9 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 
-from bevkit.geometry import GeoOrigin, wrap_angle
+from bevkit.geometry import GeoOrigin, wrap_angle, wrap_angle_scalar
 from bevkit.sim import hwenv
 from bevkit.sim.hwenv import LineType
 
@@ -97,15 +98,6 @@ class Junction:
     groups: int = 0
 
 
-def _run_starts(sorted_keys: np.ndarray) -> np.ndarray:
-    """Mask of the first element of each run of equal keys (np.r_[True, k[1:] != k[:-1]],
-    without np.r_'s overhead)."""
-    m = np.empty(len(sorted_keys), bool)
-    m[:1] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=m[1:])
-    return m
-
-
 class LaneTable:
     """Every lane sampled every SAMPLE_DS metres, flat arrays: the vectorised fast path.
 
@@ -153,88 +145,148 @@ class LaneTable:
 
     def _candidates(self, xy, rings: int) -> np.ndarray:
         """Sample indices in the (2 rings + 1)^2 cells around xy (clipped to the grid), cell by
-        cell in key order. The cells of one column have consecutive keys, so their samples are
-        one contiguous run of the sorted index: one slice per column (plain ints; this runs
-        several times per world step and small numpy calls cost more than the work)."""
-        c = np.floor(np.asarray(xy) / INDEX_CELL).astype(np.int64) - self.cell_min
-        nx, ny = self.cell_shape
-        cx, cy = int(c[0]), int(c[1])
-        x0, x1 = min(max(cx - rings, 0), nx - 1), max(min(cx + rings, nx - 1), 0)
-        y0, y1 = min(max(cy - rings, 0), ny - 1), max(min(cy + rings, ny - 1), 0)
-        start = self._cell_start
-        spans = []
-        for col in range(x0, x1 + 1):
-            a, b = int(start[col * ny + y0]), int(start[col * ny + y1 + 1])
-            if b > a:
-                spans.append(self._cell_order[a:b])
-        return np.concatenate(spans) if spans else np.zeros(0, np.int64)
+        cell in key order."""
+        return _cell_samples(float(xy[0]), float(xy[1]), rings, self.cell_min[0],
+                             self.cell_min[1], self.cell_shape[0], self.cell_shape[1],
+                             self._cell_start, self._cell_order)
 
     def position(self, lane: np.ndarray, s: np.ndarray, lateral=0.0):
-        """Vectorised lane.position(s, lateral) and heading_at(s) from the samples."""
-        lane = np.asarray(lane)
-        s = np.clip(np.asarray(s, float), 0.0, self.length[lane])
-        f = s / self.step[lane]
-        i0 = np.minimum(f.astype(np.int64), self._last_seg[lane])
-        w = (f - i0)[..., None]
-        j = self.offsets[lane] + i0
-        p = self.pts[j] * (1 - w) + self.pts[j + 1] * w
-        h0, h1 = self.heading[j], self.heading[j + 1]
-        h = h0 + wrap_angle(h1 - h0) * w[..., 0]
-        lat = np.asarray(lateral, float)
-        left = np.empty(h.shape + (2,))      # the left normal (np.stack of it, fewer calls)
-        left[..., 0] = -np.sin(h)
-        left[..., 1] = np.cos(h)
-        p = p + lat[..., None] * left
-        return p, h
+        """Vectorised lane.position(s, lateral) and heading_at(s) from the samples (1-D
+        arrays; `lateral` a number or one per lane): interpolated between the two samples
+        around s, which is clipped to the lane."""
+        return _lane_poses(np.asarray(lane, np.int64).reshape(-1),
+                           np.asarray(s, np.float64).reshape(-1),
+                           np.atleast_1d(np.asarray(lateral, np.float64)), self.pts,
+                           self.heading, self.offsets, self.step,
+                           self._last_seg, self.length)
 
     def near(self, xy, radius: float):
-        """Every lane passing within `radius` of a point: arrays (lane, s, lateral)."""
-        xy = np.asarray(xy, float)
-        cand = self._candidates(xy, max(1, int(math.ceil(radius / INDEX_CELL))))
-        if cand.size == 0:
-            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-        d = xy - self.pts[cand]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        lanes = self.lane_of_sample[cand]
-        order = np.lexsort((dist, lanes))
-        first = order[_run_starts(lanes[order])]
-        first = first[dist[first] < radius + SAMPLE_DS]
-        hd = self.heading[cand[first]]
-        along = d[first, 0] * np.cos(hd) + d[first, 1] * np.sin(hd)
-        lateral = np.cos(hd) * d[first, 1] - np.sin(hd) * d[first, 0]
-        s = np.clip(self.s[cand[first]] + along, 0, self.length[lanes[first]])
-        keep = np.abs(lateral) < radius
-        return lanes[first][keep], s[keep], lateral[keep]
+        """Every lane passing within `radius` of a point: arrays (lane, s, lateral), in
+        increasing lane order. Each lane is measured from its sample nearest to the point."""
+        x, y = float(xy[0]), float(xy[1])
+        cand = self._candidates((x, y), max(1, int(math.ceil(radius / INDEX_CELL))))
+        return _near_lanes(x, y, float(radius), cand, self.pts, self.heading, self.s,
+                           self.length, self.lane_of_sample)
 
     def localise(self, xy, heading: float | None = None, rings: int = 1):
         """Closest lane by highway-env's metric (|lateral| + distance past the ends + heading
         error), from the spatial index. Returns (lane, s, lateral, metric)."""
-        xy = np.asarray(xy, float)
-        cand = self._candidates(xy, rings)
+        x, y = float(xy[0]), float(xy[1])
+        cand = self._candidates((x, y), rings)
         while cand.size == 0 and rings < 64:
             rings *= 2
-            cand = self._candidates(xy, rings)
+            cand = self._candidates((x, y), rings)
         if cand.size == 0:  # far outside the town: every sample is a candidate
             cand = np.arange(len(self.pts))
-        # per lane, trust only its sample nearest to the point
-        d = xy - self.pts[cand]
-        dist = np.hypot(d[:, 0], d[:, 1])
-        lanes = self.lane_of_sample[cand]
-        order = np.lexsort((dist, lanes))
-        first = order[_run_starts(lanes[order])]
-        cand, d = cand[first], d[first]
-        hd = self.heading[cand]
-        t = np.stack([np.cos(hd), np.sin(hd)], -1)
-        along = (d * t).sum(-1)
-        lateral = t[:, 0] * d[:, 1] - t[:, 1] * d[:, 0]
-        lanes = self.lane_of_sample[cand]
-        s = np.clip(self.s[cand] + along, -1e9, 1e9)
-        L = self.length[lanes]
-        metric = np.abs(lateral) + np.maximum(s - L, 0) + np.maximum(-s, 0)
-        if heading is not None:
-            metric = metric + np.abs(wrap_angle(heading - hd))
-        k = int(np.argmin(metric))
-        return int(lanes[k]), float(s[k]), float(lateral[k]), float(metric[k])
+        lane, s, lat, metric = _closest_lane(
+            x, y, 0.0 if heading is None else float(heading), heading is not None, cand,
+            self.pts, self.heading, self.s, self.length, self.lane_of_sample)
+        return int(lane), float(s), float(lat), float(metric)
+
+
+# ---------------------------------------------------------------------------------------------
+# the spatial index's kernels (numba: these run several times per world step, on a few dozen
+# samples, where numpy's per-call overhead costs more than the arithmetic)
+
+@njit(cache=True)
+def _lane_poses(lane, s, lateral, pts, heading, offsets, step, last_seg, length):
+    p, h = np.empty((len(lane), 2)), np.empty(len(lane))
+    for k in range(len(lane)):
+        ln = lane[k]
+        f = min(max(s[k], 0.0), length[ln]) / step[ln]
+        i0 = min(int(f), last_seg[ln])
+        w = f - i0
+        j = offsets[ln] + i0
+        h[k] = heading[j] + wrap_angle_scalar(heading[j + 1] - heading[j]) * w
+        # the left normal (-sin h, cos h) times the lateral offset
+        lat = lateral[min(k, len(lateral) - 1)]   # one offset for all, or one per lane
+        p[k, 0] = pts[j, 0] * (1 - w) + pts[j + 1, 0] * w + lat * -math.sin(h[k])
+        p[k, 1] = pts[j, 1] * (1 - w) + pts[j + 1, 1] * w + lat * math.cos(h[k])
+    return p, h
+
+
+@njit(cache=True)
+def _cell_samples(x, y, rings, min_x, min_y, nx, ny, cell_start, cell_order):
+    """Sample indices of the cells within `rings` cells of (x, y), clipped to the grid. The
+    cells of one grid column have consecutive keys, so their samples are one run of
+    `cell_order`: one slice per column."""
+    cx = int(math.floor(x / INDEX_CELL)) - min_x
+    cy = int(math.floor(y / INDEX_CELL)) - min_y
+    x0, x1 = min(max(cx - rings, 0), nx - 1), max(min(cx + rings, nx - 1), 0)
+    y0, y1 = min(max(cy - rings, 0), ny - 1), max(min(cy + rings, ny - 1), 0)
+    n = 0
+    for col in range(x0, x1 + 1):
+        n += max(cell_start[col * ny + y1 + 1] - cell_start[col * ny + y0], 0)
+    out = np.empty(n, np.int64)
+    n = 0
+    for col in range(x0, x1 + 1):
+        for k in range(cell_start[col * ny + y0], cell_start[col * ny + y1 + 1]):
+            out[n] = cell_order[k]
+            n += 1
+    return out
+
+
+@njit(cache=True)
+def _nearest_per_lane(x, y, cand, pts, lane_of_sample, n_lanes):
+    """For each lane among the candidate samples, the position in `cand` of its sample nearest
+    to (x, y) (the first one on ties), in increasing lane order; and every candidate's
+    distance."""
+    dist = np.empty(len(cand))
+    best = np.full(n_lanes, -1)
+    seen = np.empty(len(cand), np.int64)
+    n = 0
+    for k in range(len(cand)):
+        i = cand[k]
+        dist[k] = math.hypot(x - pts[i, 0], y - pts[i, 1])
+        lane = lane_of_sample[i]
+        if best[lane] < 0:
+            seen[n] = lane
+            n += 1
+            best[lane] = k
+        elif dist[k] < dist[best[lane]]:
+            best[lane] = k
+    return best[np.sort(seen[:n])], dist
+
+
+@njit(cache=True)
+def _near_lanes(x, y, radius, cand, pts, heading, s_of, length, lane_of_sample):
+    first, dist = _nearest_per_lane(x, y, cand, pts, lane_of_sample, len(length))
+    lanes, s, lat = np.empty(len(first), np.int64), np.empty(len(first)), np.empty(len(first))
+    n = 0
+    for k in first:
+        if not dist[k] < radius + SAMPLE_DS:
+            continue
+        i = cand[k]
+        dx, dy = x - pts[i, 0], y - pts[i, 1]
+        c, sn = math.cos(heading[i]), math.sin(heading[i])
+        lateral = c * dy - sn * dx
+        if abs(lateral) < radius:
+            lane = lane_of_sample[i]
+            lanes[n] = lane
+            s[n] = min(max(s_of[i] + (dx * c + dy * sn), 0.0), length[lane])
+            lat[n] = lateral
+            n += 1
+    return lanes[:n], s[:n], lat[:n]
+
+
+@njit(cache=True)
+def _closest_lane(x, y, heading, use_heading, cand, pts, heading_of, s_of, length,
+                  lane_of_sample):
+    first, _ = _nearest_per_lane(x, y, cand, pts, lane_of_sample, len(length))
+    best = (-1, 0.0, 0.0, np.inf)
+    for k in first:
+        i = cand[k]
+        dx, dy = x - pts[i, 0], y - pts[i, 1]
+        c, sn = math.cos(heading_of[i]), math.sin(heading_of[i])
+        lateral = c * dy - sn * dx
+        s = min(max(s_of[i] + (dx * c + dy * sn), -1e9), 1e9)
+        lane = lane_of_sample[i]
+        metric = abs(lateral) + max(s - length[lane], 0.0) + max(-s, 0.0)
+        if use_heading:
+            metric = metric + abs(wrap_angle_scalar(heading - heading_of[i]))
+        if metric < best[3]:   # the first of equal metrics, like np.argmin
+            best = (lane, s, lateral, metric)
+    return best
 
 
 @dataclass

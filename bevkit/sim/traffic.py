@@ -16,9 +16,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from highway_env.vehicle.behavior import IDMVehicle
 
-from bevkit.geometry import box_corners, boxes_overlap
+from bevkit.geometry import box_corners, quads_overlap
 from bevkit.sim.town import GREEN, RED, YELLOW, Town
 
 # highway-env's IDM constants (IDMVehicle), shared so both agree
@@ -377,22 +378,26 @@ class Traffic:
                     break
 
     def _count_collisions(self):
-        n = len(self.s)
-        if n < 2:
+        if len(self.s) < 2:
             return
-        if self._pair_r2 is None or len(self._pair_r2) != n:
-            # lengths never change: the pair radii and the upper triangle are made once
+        if self._pair_r2 is None or len(self._pair_r2) != len(self.s):
+            # lengths never change: the pair radii are made once
             r = (self.length[:, None] + self.length[None, :]) / 2
             self._pair_r2 = r ** 2
-            self._upper = np.triu(np.ones((n, n), bool), 1)
-        dx = self.xy[:, None, 0] - self.xy[None, :, 0]
-        dy = self.xy[:, None, 1] - self.xy[None, :, 1]
-        i, j = np.nonzero((dx * dx + dy * dy < self._pair_r2) & self._upper)
-        if i.size == 0:
-            self.collision_pairs = set()
-            return
-        corners = box_corners(self.xy, self.yaw, self.length, self.width)  # row by row
-        hit = boxes_overlap(corners[i], corners[j])
-        now = {(int(a), int(b)) for a, b in zip(i[hit], j[hit])}
+        corners = box_corners(self.xy, self.yaw, self.length, self.width)
+        now = set(_overlapping_pairs(self.xy, corners, self._pair_r2))
         self.collisions += len(now - self.collision_pairs)
         self.collision_pairs = now
+
+
+@njit(cache=True)
+def _overlapping_pairs(xy, corners, r2):
+    """Pairs (i, j), i < j, whose boxes overlap; only pairs whose centres are closer than
+    sqrt(r2[i, j]) are tested."""
+    pairs = [(0, 0) for _ in range(0)]   # an empty list of int pairs (numba types it)
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            if dx * dx + dy * dy < r2[i, j] and quads_overlap(corners[i], corners[j]):
+                pairs.append((i, j))
+    return pairs

@@ -171,22 +171,16 @@ class World:
     def _obstacles(self) -> Obstacles:
         """The ego and pedestrians on the road, as lane obstacles for NPCs."""
         T = self.town.lanes
-        lanes, ss, vs = [], [], []
-        ln, s, lat = T.near(self.ego.position, 2.5)
+        ln, s, _ = T.near(self.ego.position, 2.5)
         if len(ln):  # the lanes the ego drives along (all at once: position is elementwise)
             _, h = T.position(ln, s)
             along = np.abs(wrap_angle(self.ego.heading - h)) < math.pi / 2
-            lanes = list(ln[along])
-            ss = list(s[along] - self.ego.LENGTH / 2)
-            vs = [self.ego.speed] * len(lanes)
-        n_ego = len(lanes)
-        ln, s = self.peds.road_obstacles()
-        lanes += list(ln)
-        ss += list(s - WALKER_REAR_M)
-        vs += [0.0] * len(ln)
-        walker = np.arange(len(lanes)) >= n_ego
-        return Obstacles(np.asarray(lanes, np.int64), np.asarray(ss, float),
-                         np.asarray(vs, float), walker)
+            ln, s = ln[along], s[along] - self.ego.LENGTH / 2
+        walk_ln, walk_s = self.peds.road_obstacles()
+        n_ego, n_walk = len(ln), len(walk_ln)
+        return Obstacles(np.concatenate([ln, walk_ln]), np.concatenate([s, walk_s - WALKER_REAR_M]),
+                         np.concatenate([np.full(n_ego, float(self.ego.speed)), np.zeros(n_walk)]),
+                         np.arange(n_ego + n_walk) >= n_ego)
 
     def _advance_route(self):
         r = self.route
