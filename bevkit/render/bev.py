@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from bevkit.geometry import BevGrid, box_corners
+from bevkit.geometry import BevGrid, box_corners, box_corners_into
 from bevkit.sim.state import Snapshot
 
 # ---------------------------------------------------------------------------------------------
@@ -162,34 +162,54 @@ def _box_corners_px(affine, xy, yaw, half_l, half_w) -> np.ndarray:
     return _apply(affine, box_corners(xy, yaw, 2 * np.asarray(half_l), 2 * np.asarray(half_w)))
 
 
+@njit(cache=True)
+def _boxes_in_reach(xy, yaw, half, ego_x, ego_y, reach_m):
+    """World corners (N, 4, 2) of the boxes (centre, yaw, half extents) whose centre is within
+    reach_m plus their half diagonal of the ego: those that can reach the BEV square."""
+    near = [0 for _ in range(0)]   # an empty list of ints (numba types it from this)
+    for k in range(len(xy)):
+        dx, dy = xy[k, 0] - ego_x, xy[k, 1] - ego_y
+        r = reach_m + math.sqrt(half[k, 0] * half[k, 0] + half[k, 1] * half[k, 1])
+        if dx * dx + dy * dy <= r * r:
+            near.append(k)
+    i = np.array(near, np.int64)
+    out = np.empty((len(i), 4, 2))
+    box_corners_into(out, xy[i], yaw[i], 2 * half[i, 0], 2 * half[i, 1])
+    return out
+
+
 def _strip_px(points: np.ndarray, half_w: float) -> np.ndarray | None:
     """Band polygon of a pixel-space polyline, half-width `half_w` px (vertex normals averaged
     over the neighbouring segments). None when the polyline has no length."""
-    p = np.asarray(points, np.float64)
-    if len(p) > 1:
-        keep = np.empty(len(p), bool)
-        keep[0] = True
-        keep[1:] = _row_norms(p[1:] - p[:-1]) > 1e-6
-        p = p[keep]
-    if len(p) < 2:
-        return None
-    # np.gradient(p, axis=0) written out (same arithmetic, a fifth of the cost): central
-    # differences inside, one-sided at the ends
-    d = np.empty_like(p)
-    d[1:-1] = (p[2:] - p[:-2]) / 2.0
-    d[0] = p[1] - p[0]
-    d[-1] = p[-1] - p[-2]
-    d /= (_row_norms(d) + 1e-12)[:, None]
-    n = np.empty_like(d)
-    n[:, 0] = -d[:, 1]
-    n[:, 1] = d[:, 0]
-    return np.concatenate([p + n * half_w, (p - n * half_w)[::-1]])
+    band = _band(np.asarray(points, np.float64).reshape(-1, 2), float(half_w))
+    return band if len(band) else None
 
 
-def _row_norms(v: np.ndarray) -> np.ndarray:
-    """np.linalg.norm(v, axis=1) of (N, 2) rows, the same sqrt(x*x + y*y) without its
-    overhead (this runs every frame)."""
-    return np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1])
+@njit(cache=True)
+def _band(p, half_w):
+    """`_strip_px`'s polygon: repeated points dropped, then each point moved half_w to both
+    sides along its normal, the normal of the central difference (one-sided at the ends);
+    left side forwards, right side backwards. Empty when fewer than two points remain."""
+    keep = np.ones(len(p), np.bool_)
+    for k in range(1, len(p)):
+        dx, dy = p[k, 0] - p[k - 1, 0], p[k, 1] - p[k - 1, 1]
+        keep[k] = math.sqrt(dx * dx + dy * dy) > 1e-6
+    p = p[keep]
+    n = len(p)
+    if n < 2:
+        return np.zeros((0, 2))
+    out = np.empty((2 * n, 2))
+    for k in range(n):
+        a, b = max(k - 1, 0), min(k + 1, n - 1)
+        dx, dy = p[b, 0] - p[a, 0], p[b, 1] - p[a, 1]
+        if 0 < k < n - 1:
+            dx, dy = dx / 2.0, dy / 2.0
+        norm = math.sqrt(dx * dx + dy * dy) + 1e-12
+        nx, ny = -(dy / norm), dx / norm
+        out[k, 0], out[k, 1] = p[k, 0] + nx * half_w, p[k, 1] + ny * half_w
+        out[2 * n - 1 - k, 0] = p[k, 0] - nx * half_w
+        out[2 * n - 1 - k, 1] = p[k, 1] - ny * half_w
+    return out
 
 
 def _cut_polyline(points: np.ndarray, s0: float, s1: float) -> np.ndarray:
@@ -349,11 +369,10 @@ class BevRenderer:
             xy = np.asarray(xy, float).reshape(-1, 2)
             if len(xy) == 0:
                 continue
-            i = self._near(xy, ego, np.sqrt((half * half).sum(-1)))
-            if len(i):
-                q = _box_corners_px(A, xy[i], np.asarray(yaw, float).reshape(-1)[i],
-                                    half[i, 0], half[i, 1])
-                groups.append((q, np.full(len(i), li)))
+            q = _boxes_in_reach(xy, np.asarray(yaw, float).reshape(-1), half, float(ego[0]),
+                                float(ego[1]), self._reach_m)
+            if len(q):
+                groups.append((_apply(A, q), np.full(len(q), li)))
         z, state = self.active_zones(snap)
         if len(z):
             k = self._near(self._zone_centre[z], ego, self._zone_reach[z])

@@ -233,19 +233,23 @@ def _nearest_per_lane(x, y, cand, pts, lane_of_sample, n_lanes):
     distance."""
     dist = np.empty(len(cand))
     best = np.full(n_lanes, -1)
-    seen = np.empty(len(cand), np.int64)
+    seen = np.empty(len(cand), np.int64)   # the lanes met, kept sorted (a handful)
     n = 0
     for k in range(len(cand)):
         i = cand[k]
         dist[k] = math.hypot(x - pts[i, 0], y - pts[i, 1])
         lane = lane_of_sample[i]
         if best[lane] < 0:
-            seen[n] = lane
+            j = n
+            while j > 0 and seen[j - 1] > lane:
+                seen[j] = seen[j - 1]
+                j -= 1
+            seen[j] = lane
             n += 1
             best[lane] = k
         elif dist[k] < dist[best[lane]]:
             best[lane] = k
-    return best[np.sort(seen[:n])], dist
+    return best[seen[:n]], dist
 
 
 @njit(cache=True)

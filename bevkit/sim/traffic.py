@@ -80,6 +80,9 @@ class Traffic:
                                   for i in range(len(T))])
         # first successor of every lane (-1: none), looked up every step
         self._succ0 = np.array([succ[0] if succ else -1 for succ in town.successors], np.int64)
+        # connector -> lanes it must not share with, and connectors leaving the same lane, flat
+        self._conflicts = _flatten(town.conflicts)
+        self._siblings = _flatten(town.siblings)
         self._ring_entry = np.array([bool(town.is_connector[i] and self._on_ring[
             town.successors[i][0]]) for i in range(len(T))])
         kinds = rng.choice(len(KINDS), size=n, p=[k[1] for k in KINDS])
@@ -149,16 +152,6 @@ class Traffic:
         p, h = self.town.lanes.position(self.lane, self.s, self.lat)
         self.xy, self.yaw = p, h
 
-    @staticmethod
-    def _first_blocker(keys, lane, s_from):
-        """Index into the sorted blocker arrays of the first blocker on `lane` beyond `s_from`."""
-        if len(keys) == 0:
-            return np.zeros(len(lane), np.int64), np.zeros(len(lane), bool)
-        i = np.searchsorted(keys, lane * KEY + s_from + 50.0, side="right")
-        inside = i < len(keys)
-        i = np.minimum(i, len(keys) - 1)
-        return i, inside & (np.floor(keys[i] / KEY) == lane)
-
     def step(self, dt: float, light_state: np.ndarray, extra: Obstacles,
              ego_lane: int = -1, ego_next: int = -1):
         town, T = self.town, self.town.lanes
@@ -166,7 +159,8 @@ class Traffic:
         if n == 0:
             return
         L = self.length
-        # 1. blockers: every vehicle's rear, plus the ego and pedestrians on the road
+        # 1. blockers: every vehicle's rear, plus the ego and pedestrians on the road, sorted
+        # by (lane, s) into one key
         b_lane = np.concatenate([self.lane, extra.lane])
         b_s = np.concatenate([self.s - L / 2, extra.s])
         b_v = np.concatenate([self.speed, extra.speed])
@@ -175,47 +169,12 @@ class Traffic:
         order = np.argsort(keys, kind="stable")
         keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
         walker = walker[order]
-        front = self.s + L / 2
-        gap = np.full(n, 1e3)
-        dv = np.zeros(n)
-        # on its own lane: vehicles and the ego from its own rear on (one cutting in beside it
-        # counts), walkers only from 0.5 m behind its front bumper: a walker beside the body is
-        # not in its path, and stopping for one deadlocks, since the walker waits for the vehicle
-        # in front of it (Town03 seed 3001 of endless-cpu: a truck and a walker, for minutes)
-        for among, s_from, reach in ((~walker, self.s - L / 2 + 1e-6, -L),
-                                     (walker, front - 0.5 - WALKER_REAR_M, -np.inf)):
-            if not among.any():
-                continue
-            k_, s_, v_ = keys[among], b_s[among], b_v[among]
-            i, ok = self._first_blocker(k_, self.lane, s_from)
-            g = s_[i] - front
-            use = ok & (g < gap) & (g > reach)
-            gap = np.where(use, g, gap)
-            dv = np.where(use, self.speed - v_[i], dv)
-        # queued: someone (a vehicle, the ego, a pedestrian) is between it and its stop line
-        queued = gap < T.length[self.lane] - front
-        # mid lane change, the lane being left still has the vehicle's tail in it
-        changing = np.abs(self.lat) > 0.3
-        if changing.any():
-            origin = np.where(self.lat < 0, town.right_of[self.lane], town.left_of[self.lane])
-            origin = np.where(changing & (origin >= 0), origin, -1)
-            i, ok = self._first_blocker(keys, origin, self.s - L / 2 + 1e-6)
-            g = b_s[i] - front
-            use = ok & (origin >= 0) & (g < gap) & (g > -L)
-            gap = np.where(use, g, gap)
-            dv = np.where(use, self.speed - b_v[i], dv)
-        rem = T.length[self.lane] - front
         nxt = self.next
-        i, ok = self._first_blocker(keys, nxt, -1e3)
-        g = rem + b_s[i]
-        use = ok & (g < gap)
-        gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
-        # and one lane further when the next one is a short connector
-        nn = self._succ0[nxt]
-        i, ok = self._first_blocker(keys, nn, -1e3)
-        g = rem + T.length[nxt] + b_s[i]
-        use = ok & (g < gap)
-        gap, dv = np.where(use, g, gap), np.where(use, self.speed - b_v[i], dv)
+        gap, dv, queued = _leader_gaps(
+            self.lane, self.s, L, self.speed, self.lat, nxt, T.length, town.left_of,
+            town.right_of, self._succ0, keys, b_s, b_v, walker)
+        front = self.s + L / 2
+        rem = T.length[self.lane] - front
 
         # merges: vehicles on different lanes heading into the same lane take turns; each
         # follows the rear of whoever is nearer to the merge point
@@ -319,27 +278,11 @@ class Traffic:
         if not want.any():
             return
         held = self._holders(ego_lane, ego_next)
-        for k in np.flatnonzero(want)[np.argsort(rem[want], kind="stable")]:
-            c = nxt[k]
-            if li[k] >= 0:
-                st = lstate[k]
-                if st == RED or (st == YELLOW and can_stop[k]):
-                    continue
-            conf = town.conflicts[c]
-            if conf.size and held[conf].any():
-                continue
-            sib = town.siblings[c]
-            if sib.size:
-                on_sib = (self.lane[:, None] == sib).any(1) & (self.s < self.length + 3.0)
-                if on_sib.any():
-                    continue
-            dst = town.successors[c][0]
-            on_dst = (b_lane == dst) & (b_s < self.length[k] + 4.0)
-            on_c = (self.lane == c) & (self.s > town.lanes.length[c] - 2.0)
-            if on_dst.any() or on_c.any():
-                continue
-            self.granted[k] = True
-            held[c] += 1
+        # first in line first: the grants of one step are given in order of distance
+        order = np.flatnonzero(want)[np.argsort(rem[want], kind="stable")]
+        _grant(order, nxt, li, lstate, can_stop, *self._conflicts, *self._siblings, self.lane,
+               self.s, self.length, self._succ0, b_lane, b_s, town.lanes.length, held,
+               self.granted)
 
     def _lane_changes(self, keys, b_s, b_v, b_lane):
         town, T = self.town, self.town.lanes
@@ -388,6 +331,92 @@ class Traffic:
         now = set(_overlapping_pairs(self.xy, corners, self._pair_r2))
         self.collisions += len(now - self.collision_pairs)
         self.collision_pairs = now
+
+
+def _flatten(rows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Ragged rows -> (values, start of each row (len(rows) + 1)): row i is
+    values[start[i]:start[i + 1]]."""
+    start = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum([len(r) for r in rows], out=start[1:])
+    return np.concatenate([np.asarray(r, np.int64) for r in rows] + [np.zeros(0, np.int64)]), start
+
+
+@njit(cache=True)
+def _grant(order, nxt, li, lstate, can_stop, conflicts, conflict_start, siblings, sibling_start,
+           lane, s, length, succ0, b_lane, b_s, lane_length, held, granted):
+    """Junction grants, vehicle by vehicle in `order`: a vehicle may enter its next lane (a
+    connector c) unless its light is red (or yellow with room to stop), a lane conflicting
+    with c is held, a vehicle is still at the start of a connector leaving the same lane, the
+    exit lane's start is occupied or a vehicle is about to leave c. Each grant holds c for the
+    vehicles after it (`held` and `granted` are updated in place)."""
+    for k in order:
+        c = nxt[k]
+        if li[k] >= 0 and (lstate[k] == RED or (lstate[k] == YELLOW and can_stop[k])):
+            continue
+        if held[conflicts[conflict_start[c]:conflict_start[c + 1]]].any():
+            continue
+        sib = siblings[sibling_start[c]:sibling_start[c + 1]]
+        blocked = False
+        for v in range(len(lane)):  # on a sibling connector, near its start
+            if s[v] < length[v] + 3.0 and (sib == lane[v]).any():
+                blocked = True
+                break
+        dst = succ0[c]
+        for v in range(len(b_lane)):  # the exit lane's start occupied
+            blocked = blocked or (b_lane[v] == dst and b_s[v] < length[k] + 4.0)
+        for v in range(len(lane)):    # someone about to leave c
+            blocked = blocked or (lane[v] == c and s[v] > lane_length[c] - 2.0)
+        if not blocked:
+            granted[k] = True
+            held[c] += 1
+
+
+@njit(cache=True)
+def _first_blocker(keys, lane, s_from):
+    """Index into the sorted blocker keys of the first blocker on `lane` beyond `s_from`, or
+    -1 when there is none."""
+    i = np.searchsorted(keys, lane * KEY + s_from + 50.0, side="right")
+    return i if i < len(keys) and math.floor(keys[i] / KEY) == lane else -1
+
+
+@njit(cache=True)
+def _leader_gaps(lane, s, length, speed, lat, nxt, lane_length, left_of, right_of, succ0,
+                 keys, b_s, b_v, walker):
+    """Each NPC's gap to what is in front of it (bumper to bumper, 1e3 when nothing is) and its
+    speed over that, from the blockers sorted by key (lane * KEY + rear s + 50); and whether
+    something stands between it and its stop line (queued).
+
+    On its own lane: vehicles and the ego from its own rear on (one cutting in beside it
+    counts), walkers only from 0.5 m behind its front bumper: a walker beside the body is not in
+    its path, and stopping for one deadlocks, since the walker waits for the vehicle in front
+    of it (Town03 seed 3001 of endless-cpu: a truck and a walker, for minutes). Mid lane change,
+    the lane being left still has its tail in it. Then the next lane, and the one after it
+    (the next one may be a short connector)."""
+    veh, walk = np.flatnonzero(~walker), np.flatnonzero(walker)
+    veh_keys, walk_keys = keys[veh], keys[walk]
+    gap, dv, queued = np.full(len(s), 1e3), np.zeros(len(s)), np.zeros(len(s), np.bool_)
+    for k in range(len(s)):
+        front = s[k] + length[k] / 2
+        i = _first_blocker(veh_keys, lane[k], s[k] - length[k] / 2 + 1e-6)
+        if i >= 0 and -length[k] < b_s[veh[i]] - front < gap[k]:
+            gap[k], dv[k] = b_s[veh[i]] - front, speed[k] - b_v[veh[i]]
+        i = _first_blocker(walk_keys, lane[k], front - 0.5 - WALKER_REAR_M)
+        if i >= 0 and b_s[walk[i]] - front < gap[k]:
+            gap[k], dv[k] = b_s[walk[i]] - front, speed[k] - b_v[walk[i]]
+        queued[k] = gap[k] < lane_length[lane[k]] - front
+        origin = right_of[lane[k]] if lat[k] < 0 else left_of[lane[k]]
+        if abs(lat[k]) > 0.3 and origin >= 0:
+            i = _first_blocker(keys, origin, s[k] - length[k] / 2 + 1e-6)
+            if i >= 0 and -length[k] < b_s[i] - front < gap[k]:
+                gap[k], dv[k] = b_s[i] - front, speed[k] - b_v[i]
+        rem = lane_length[lane[k]] - front
+        i = _first_blocker(keys, nxt[k], -1e3)
+        if i >= 0 and rem + b_s[i] < gap[k]:
+            gap[k], dv[k] = rem + b_s[i], speed[k] - b_v[i]
+        i = _first_blocker(keys, succ0[nxt[k]], -1e3)
+        if i >= 0 and rem + lane_length[nxt[k]] + b_s[i] < gap[k]:
+            gap[k], dv[k] = rem + lane_length[nxt[k]] + b_s[i], speed[k] - b_v[i]
+    return gap, dv, queued
 
 
 @njit(cache=True)

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 from highway_env.road.road import Road as HighwayRoad
+from numba import njit
 
 from bevkit import BevkitError
 from bevkit.config import Config, get_config
@@ -228,16 +229,9 @@ class World:
             return True
         if self.held_crossing_ahead(10) >= 0:
             return True
-        c, s = math.cos(self.ego.heading), math.sin(self.ego.heading)
-        for xy in (self.traffic.xy, self.peds.xy):
-            if len(xy) == 0:
-                continue
-            d = xy - self.ego.position
-            ahead = d[:, 0] * c + d[:, 1] * s
-            side = -d[:, 0] * s + d[:, 1] * c
-            if ((ahead > 0) & (ahead < 12) & (np.abs(side) < 2.5)).any():
-                return True
-        return False
+        x, y, h = float(self.ego.position[0]), float(self.ego.position[1]), self.ego.heading
+        return _any_in_front(self.traffic.xy.reshape(-1, 2), x, y, h) or _any_in_front(
+            self.peds.xy.reshape(-1, 2), x, y, h)
 
     # -- observations --------------------------------------------------------------------------
     @property
@@ -286,3 +280,16 @@ class World:
                   self.traffic.xy, self.traffic.speed, self.peds.xy, self.light_state):
             h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         return h.hexdigest()
+
+
+@njit(cache=True)
+def _any_in_front(xy, x, y, heading):
+    """Is any point less than 12 m ahead of (x, y) along `heading` and within 2.5 m of that
+    line?"""
+    c, s = math.cos(heading), math.sin(heading)
+    for k in range(len(xy)):
+        dx, dy = xy[k, 0] - x, xy[k, 1] - y
+        ahead, side = dx * c + dy * s, -dx * s + dy * c
+        if 0 < ahead < 12 and abs(side) < 2.5:
+            return True
+    return False
