@@ -16,8 +16,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from highway_env.vehicle.behavior import IDMVehicle
+from numba import njit
 
 from bevkit.geometry import box_corners, quads_overlap
 from bevkit.sim.town import GREEN, RED, YELLOW, Town
@@ -357,15 +357,15 @@ def _grant(order, nxt, li, lstate, can_stop, conflicts, conflict_start, siblings
             continue
         sib = siblings[sibling_start[c]:sibling_start[c + 1]]
         blocked = False
-        for v in range(len(lane)):  # on a sibling connector, near its start
-            if s[v] < length[v] + 3.0 and (sib == lane[v]).any():
+        for v in range(len(lane)):  # near the start of a sibling connector, or about to leave c
+            if ((s[v] < length[v] + 3.0 and (sib == lane[v]).any())
+                    or (lane[v] == c and s[v] > lane_length[c] - 2.0)):
                 blocked = True
                 break
-        dst = succ0[c]
-        for v in range(len(b_lane)):  # the exit lane's start occupied
-            blocked = blocked or (b_lane[v] == dst and b_s[v] < length[k] + 4.0)
-        for v in range(len(lane)):    # someone about to leave c
-            blocked = blocked or (lane[v] == c and s[v] > lane_length[c] - 2.0)
+        for v in range(len(b_lane)):  # anyone at the start of the exit lane
+            if blocked or (b_lane[v] == succ0[c] and b_s[v] < length[k] + 4.0):
+                blocked = True
+                break
         if not blocked:
             granted[k] = True
             held[c] += 1
