@@ -165,8 +165,9 @@ _SIGN_W = (1.0, -1.0, -1.0, 1.0)
 
 @njit(cache=True)
 def box_corners_into(out, xy, yaw, length, width):
+    """`box_corners` into `out` (N, 4, 2), compiled (for kernels); an argument with one row
+    serves every box."""
     for i in range(len(out)):
-        # an argument with one row serves every box
         x, y = xy[min(i, len(xy) - 1), 0], xy[min(i, len(xy) - 1), 1]
         a = yaw[min(i, len(yaw) - 1)]
         hl, hw = length[min(i, len(length) - 1)] / 2, width[min(i, len(width) - 1)] / 2
@@ -185,6 +186,7 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _boxes_overlap(a, b):
+    """`quads_overlap` of each pair a[i], b[i]."""
     out = np.empty(len(a), np.bool_)
     for i in range(len(a)):
         out[i] = quads_overlap(a[i], b[i])

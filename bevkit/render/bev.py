@@ -21,9 +21,9 @@ coordinates at pixel centres); the ego itself is never drawn:
 Rasterisation rule: a pixel is set when its centre lies inside the shape, with half-open ties
 (left/top edges inclusive, right/bottom exclusive), so areas are preserved: a 4 m x 2 m car at
 5 px/m is exactly 20 x 10 px, at 1.25 px/m 5 x 2.5 -> 5 x 2 or 5 x 3 px by position. Shapes are
-filled by an exact vectorised scanline fill (`fill_polygons`), not `cv2.fillPoly`, which rounds
-vertices to whole pixels and fills inclusively (half a pixel too much on every side) and XORs
-overlapping polygons of one call.
+filled by an exact scanline fill (`fill_polygons`, a numba kernel), not `cv2.fillPoly`, which
+rounds vertices to whole pixels and fills inclusively (half a pixel too much on every side) and
+XORs overlapping polygons of one call.
 
 Static layers (road, lane, lane_broken) are pre-rasterised once per town and resolution, by the
 same rule, into one bit-packed uint8 image at twice the BEV resolution (north up); each frame

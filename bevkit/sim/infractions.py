@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit
 
-from bevkit.geometry import box_corners_into, box_corners, quads_overlap, wrap_angle
+from bevkit.geometry import box_corners, box_corners_into, quads_overlap, wrap_angle
 from bevkit.sim.town import RED, Town
 
 DEDUP_S = 5.0
