@@ -104,13 +104,12 @@ class Pedestrians:
             e = self.edge[k]
             node = self.town.walk_edges[e][1 if self.dir[k] > 0 else 0]
             self._arrive(k, e, node, light_state, vehicle_xy)
-        # at a crosswalk: the walk signal, then a look (all waiting walkers at once; the same
-        # test as `_clear` per walker)
+        # at a crosswalk: the walk signal, then a look (all waiting walkers at once)
         wk = np.flatnonzero(self.speed == 0)
         if wk.size:
             wk = wk[light_state[self.town.walk_edge_light[self.edge[wk]]] == RED]
         if wk.size and vehicle_xy is not None and len(vehicle_xy):
-            wk = wk[_clear_of_vehicles(self.xy, wk, vehicle_xy, CROSSWALK_CLEAR_M)]
+            wk = wk[_clear_of_vehicles(self.xy[wk], vehicle_xy, CROSSWALK_CLEAR_M)]
         self.speed[wk] = self.speed_pref[wk]
         self.update_pose()
 
@@ -138,8 +137,8 @@ class Pedestrians:
 
     @staticmethod
     def _clear(xy, vehicle_xy, radius) -> bool:
-        return vehicle_xy is None or len(vehicle_xy) == 0 or bool(
-            np.min(np.hypot(*(vehicle_xy - xy).T)) > radius)
+        return vehicle_xy is None or len(vehicle_xy) == 0 or bool(_clear_of_vehicles(
+            np.asarray(xy, np.float64).reshape(1, 2), vehicle_xy, radius)[0])
 
 
 # per-step kernels (numba: a hundred walkers, where numpy's per-call overhead costs more than
@@ -193,13 +192,13 @@ def _vehicle_in_front(xy, yaw, walkers, vehicle_xy):
 
 
 @njit(cache=True)
-def _clear_of_vehicles(xy, walkers, vehicle_xy, radius):
-    """For each of `walkers`: is every vehicle farther than `radius`?"""
-    out = np.ones(len(walkers), np.bool_)
-    for n in range(len(walkers)):
-        k = walkers[n]
+def _clear_of_vehicles(points, vehicle_xy, radius):
+    """For each point: is every vehicle farther than `radius`?"""
+    out = np.ones(len(points), np.bool_)
+    for n in range(len(points)):
         for v in range(len(vehicle_xy)):
-            if not math.hypot(vehicle_xy[v, 0] - xy[k, 0], vehicle_xy[v, 1] - xy[k, 1]) > radius:
+            if not math.hypot(vehicle_xy[v, 0] - points[n, 0],
+                              vehicle_xy[v, 1] - points[n, 1]) > radius:
                 out[n] = False
                 break
     return out
