@@ -90,14 +90,15 @@ class InfractionMonitor:
               route_lanes_allowed, dist_to_route, ego_lane, waiting) -> list[dict]:
         town = self.town
         events = []
+        ego, diagonal = box_corners(xy, yaw, length, width)[0], math.hypot(length, width)
         for kind, oxy, oyaw, olen, owid in (
                 ("collision_vehicle", traffic.xy, traffic.yaw, traffic.length, traffic.width),
                 ("collision_pedestrian", peds.xy, peds.yaw, peds.size[:, 0] * PED_SCALE,
                  peds.size[:, 1] * PED_SCALE),
                 ("collision_static", self.static[:, :2], self.static[:, 4], self.static[:, 2],
                  self.static[:, 3])):
-            for k in _boxes_hit(float(xy[0]), float(xy[1]), float(yaw), length, width,
-                                math.hypot(length, width), oxy, oyaw, olen, owid):
+            for k in _boxes_hit(ego, float(xy[0]), float(xy[1]), diagonal, oxy, oyaw, olen,
+                                owid):
                 key = (kind, int(k))
                 if t - self.last_hit.get(key, -1e9) >= DEDUP_S:
                     events.append({"type": kind, "other": int(k), "t": round(t, 3)})
@@ -147,22 +148,17 @@ class InfractionMonitor:
 
 
 @njit(cache=True)
-def _boxes_hit(x, y, yaw, length, width, diagonal, oxy, oyaw, olen, owid):
-    """Indices of the boxes (oxy, oyaw, olen, owid) that overlap the ego's box (x, y, yaw,
-    length, width; `diagonal` its diagonal); only those whose centre is nearer than half the
+def _boxes_hit(ego, x, y, diagonal, oxy, oyaw, olen, owid):
+    """Indices of the boxes (oxy, oyaw, olen, owid) that overlap the ego's quad `ego` (4, 2),
+    centred at (x, y) with diagonal `diagonal`; only those whose centre is nearer than half the
     sum of both diagonals are tested."""
     hits = [0 for _ in range(0)]   # an empty list of ints (numba types it from this)
-    ego, other = np.empty((1, 4, 2)), np.empty((1, 4, 2))
-    made = False
+    other = np.empty((1, 4, 2))
     for k in range(len(oxy)):
         if math.hypot(oxy[k, 0] - x, oxy[k, 1] - y) < (
                 math.hypot(olen[k], owid[k]) + diagonal) / 2:
-            if not made:
-                box_corners_into(ego, np.array([[x, y]]), np.array([yaw]), np.array([length]),
-                                  np.array([width]))
-                made = True
             box_corners_into(other, oxy[k:k + 1], oyaw[k:k + 1], olen[k:k + 1],
-                              owid[k:k + 1])
-            if quads_overlap(ego[0], other[0]):
+                             owid[k:k + 1])
+            if quads_overlap(ego, other[0]):
                 hits.append(k)
     return hits
