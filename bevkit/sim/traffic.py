@@ -170,11 +170,11 @@ class Traffic:
         keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
         walker = walker[order]
         nxt = self.next
-        gap, dv, queued = _leader_gaps(
-            self.lane, self.s, L, self.speed, self.lat, nxt, T.length, town.left_of,
-            town.right_of, self._succ0, keys, b_s, b_v, walker)
         front = self.s + L / 2
-        rem = T.length[self.lane] - front
+        rem = T.length[self.lane] - front       # front bumper to the end of the lane
+        gap, dv, queued = _leader_gaps(
+            self.lane, self.s, front, rem, L, self.speed, self.lat, nxt, T.length,
+            town.left_of, town.right_of, self._succ0, keys, b_s, b_v, walker)
 
         # merges: vehicles on different lanes heading into the same lane take turns; each
         # follows the rear of whoever is nearer to the merge point
@@ -380,11 +380,12 @@ def _first_blocker(keys, lane, s_from):
 
 
 @njit(cache=True)
-def _leader_gaps(lane, s, length, speed, lat, nxt, lane_length, left_of, right_of, succ0,
-                 keys, b_s, b_v, walker):
+def _leader_gaps(lane, s, front, rem, length, speed, lat, nxt, lane_length, left_of, right_of,
+                 succ0, keys, b_s, b_v, walker):
     """Each NPC's gap to what is in front of it (bumper to bumper, 1e3 when nothing is) and its
     speed over that, from the blockers sorted by key (lane * KEY + rear s + 50); and whether
-    something stands between it and its stop line (queued).
+    something stands between it and its stop line (queued). `front` is each NPC's front bumper
+    (s), `rem` its distance to the end of its lane (`Traffic.step` uses both further on).
 
     On its own lane: vehicles and the ego from its own rear on (one cutting in beside it
     counts), walkers only from 0.5 m behind its front bumper: a walker beside the body is not in
@@ -396,26 +397,25 @@ def _leader_gaps(lane, s, length, speed, lat, nxt, lane_length, left_of, right_o
     veh_keys, walk_keys = keys[veh], keys[walk]
     gap, dv, queued = np.full(len(s), 1e3), np.zeros(len(s)), np.zeros(len(s), np.bool_)
     for k in range(len(s)):
-        front = s[k] + length[k] / 2
+        f = front[k]
         i = _first_blocker(veh_keys, lane[k], s[k] - length[k] / 2 + 1e-6)
-        if i >= 0 and -length[k] < b_s[veh[i]] - front < gap[k]:
-            gap[k], dv[k] = b_s[veh[i]] - front, speed[k] - b_v[veh[i]]
-        i = _first_blocker(walk_keys, lane[k], front - 0.5 - WALKER_REAR_M)
-        if i >= 0 and b_s[walk[i]] - front < gap[k]:
-            gap[k], dv[k] = b_s[walk[i]] - front, speed[k] - b_v[walk[i]]
-        queued[k] = gap[k] < lane_length[lane[k]] - front
+        if i >= 0 and -length[k] < b_s[veh[i]] - f < gap[k]:
+            gap[k], dv[k] = b_s[veh[i]] - f, speed[k] - b_v[veh[i]]
+        i = _first_blocker(walk_keys, lane[k], f - 0.5 - WALKER_REAR_M)
+        if i >= 0 and b_s[walk[i]] - f < gap[k]:
+            gap[k], dv[k] = b_s[walk[i]] - f, speed[k] - b_v[walk[i]]
+        queued[k] = gap[k] < rem[k]
         origin = right_of[lane[k]] if lat[k] < 0 else left_of[lane[k]]
         if abs(lat[k]) > 0.3 and origin >= 0:
             i = _first_blocker(keys, origin, s[k] - length[k] / 2 + 1e-6)
-            if i >= 0 and -length[k] < b_s[i] - front < gap[k]:
-                gap[k], dv[k] = b_s[i] - front, speed[k] - b_v[i]
-        rem = lane_length[lane[k]] - front
+            if i >= 0 and -length[k] < b_s[i] - f < gap[k]:
+                gap[k], dv[k] = b_s[i] - f, speed[k] - b_v[i]
         i = _first_blocker(keys, nxt[k], -1e3)
-        if i >= 0 and rem + b_s[i] < gap[k]:
-            gap[k], dv[k] = rem + b_s[i], speed[k] - b_v[i]
+        if i >= 0 and rem[k] + b_s[i] < gap[k]:
+            gap[k], dv[k] = rem[k] + b_s[i], speed[k] - b_v[i]
         i = _first_blocker(keys, succ0[nxt[k]], -1e3)
-        if i >= 0 and rem + lane_length[nxt[k]] + b_s[i] < gap[k]:
-            gap[k], dv[k] = rem + lane_length[nxt[k]] + b_s[i], speed[k] - b_v[i]
+        if i >= 0 and rem[k] + lane_length[nxt[k]] + b_s[i] < gap[k]:
+            gap[k], dv[k] = rem[k] + lane_length[nxt[k]] + b_s[i], speed[k] - b_v[i]
     return gap, dv, queued
 
 
