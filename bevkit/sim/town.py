@@ -253,6 +253,15 @@ def _nearest_per_lane(x, y, cand, pts, lane_of_sample, n_lanes):
 
 
 @njit(cache=True)
+def _on_sample(x, y, i, pts, heading, s_of):
+    """(x, y) in the frame of lane sample i: its arc length s on the lane (the sample's s plus
+    the offset along the sample's heading, unclipped) and its lateral offset (left +)."""
+    dx, dy = x - pts[i, 0], y - pts[i, 1]
+    c, sn = math.cos(heading[i]), math.sin(heading[i])
+    return s_of[i] + (dx * c + dy * sn), c * dy - sn * dx
+
+
+@njit(cache=True)
 def _near_lanes(x, y, radius, cand, pts, heading, s_of, length, lane_of_sample):
     first, dist = _nearest_per_lane(x, y, cand, pts, lane_of_sample, len(length))
     lanes, s, lat = np.empty(len(first), np.int64), np.empty(len(first)), np.empty(len(first))
@@ -261,13 +270,11 @@ def _near_lanes(x, y, radius, cand, pts, heading, s_of, length, lane_of_sample):
         if not dist[k] < radius + SAMPLE_DS:
             continue
         i = cand[k]
-        dx, dy = x - pts[i, 0], y - pts[i, 1]
-        c, sn = math.cos(heading[i]), math.sin(heading[i])
-        lateral = c * dy - sn * dx
+        along, lateral = _on_sample(x, y, i, pts, heading, s_of)
         if abs(lateral) < radius:
             lane = lane_of_sample[i]
             lanes[n] = lane
-            s[n] = min(max(s_of[i] + (dx * c + dy * sn), 0.0), length[lane])
+            s[n] = min(max(along, 0.0), length[lane])
             lat[n] = lateral
             n += 1
     return lanes[:n], s[:n], lat[:n]
@@ -280,10 +287,8 @@ def _closest_lane(x, y, heading, use_heading, cand, pts, heading_of, s_of, lengt
     best = (-1, 0.0, 0.0, np.inf)
     for k in first:
         i = cand[k]
-        dx, dy = x - pts[i, 0], y - pts[i, 1]
-        c, sn = math.cos(heading_of[i]), math.sin(heading_of[i])
-        lateral = c * dy - sn * dx
-        s = min(max(s_of[i] + (dx * c + dy * sn), -1e9), 1e9)
+        along, lateral = _on_sample(x, y, i, pts, heading_of, s_of)
+        s = min(max(along, -1e9), 1e9)
         lane = lane_of_sample[i]
         metric = abs(lateral) + max(s - length[lane], 0.0) + max(-s, 0.0)
         if use_heading:
