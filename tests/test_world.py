@@ -88,10 +88,9 @@ def test_idm_matches_highway_env():
         theirs = ego.acceleration(ego, front)
         # highway-env measures centre to centre with a 10 m wanted distance for 5 m cars;
         # bevkit feeds the same formula bumper gaps with its own standstill gap
-        ours = idm_acceleration(np.array([v_ego]), np.array([min(8.0, ego.lane.speed_limit)]),
-                                np.array([gap + 5.0]), np.array([v_ego - v_front]),
-                                min_gap=IDMVehicle.DISTANCE_WANTED)
-        assert ours[0] == pytest.approx(theirs, rel=1e-6)
+        ours = idm_acceleration(v_ego, min(8.0, ego.lane.speed_limit), gap + 5.0,
+                                v_ego - v_front, IDMVehicle.DISTANCE_WANTED)
+        assert ours == pytest.approx(theirs, rel=1e-6)
 
 
 def test_light_cycle():
@@ -311,3 +310,41 @@ def test_lane_index_queries_match_numpy_references_bit_for_bit():
                       + abs(float(wrap_angle(h - T.heading[i]))))
             rows.append((lane, s, lat, metric))
         assert T.localise(p, h) == rows[int(np.argmin([r[3] for r in rows]))]
+
+
+def test_npc_idm_step_matches_the_numpy_formulation_bit_for_bit():
+    """`_idm_step` against the vectorised numpy it replaced, signed zeros included (numpy's
+    maximum keeps its second argument on ties)."""
+    from bevkit.sim.traffic import (ACC_MAX, DECEL_COMFORT, DELTA, EMERGENCY_DECEL, MIN_GAP,
+                                    TIME_WANTED, _idm_step)
+
+    def idm(v, v0, gap, dv):
+        v = np.maximum(v, 0.0)
+        free = ACC_MAX * (1.0 - np.power(v / np.maximum(v0, 1e-3), DELTA))
+        s_star = MIN_GAP + np.maximum(0.0, v * TIME_WANTED
+                                      + v * dv / (2 * np.sqrt(ACC_MAX * DECEL_COMFORT)))
+        return free - ACC_MAX * np.square(s_star / np.maximum(gap, 1e-2))
+
+    rng = np.random.default_rng(3)
+    n, lanes, dt = 400, 30, 0.1
+    speed = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(0, 14, n))
+    s, rem = rng.uniform(0, 80, n), rng.uniform(-2, 60, n)
+    lat = rng.choice([0.0, -0.0, 0.05, -0.05, 2.0, -3.5], n)
+    v0, cap = rng.uniform(4, 14, n), rng.uniform(3, 14, lanes)
+    lane, nxt = rng.integers(0, lanes, n), rng.integers(0, lanes, n)
+    gap = np.where(rng.random(n) < 0.3, 1e3, rng.uniform(-1, 40, n))
+    dv = rng.uniform(-5, 5, n)
+    is_connector, granted = rng.random(lanes) < 0.5, rng.random(n) < 0.5
+
+    target = np.minimum(np.minimum(v0, cap[lane]), cap[nxt] + np.maximum(rem, 0) * 0.35)
+    g_stop = np.where(is_connector[nxt] & ~granted, rem - 0.5, 1e3)
+    a = np.clip(np.minimum(idm(speed, target, gap, dv), idm(speed, target, g_stop, speed)),
+                -EMERGENCY_DECEL, ACC_MAX)
+    want_speed = np.maximum(0.0, speed + a * dt)
+    want = (a, want_speed, s + want_speed * dt,
+            np.sign(lat) * np.maximum(0.0, np.abs(lat) - 1.2 * dt))
+    got = _idm_step(speed, s, lat, v0, cap, lane, nxt, rem, gap, dv, is_connector, granted,
+                    dt, 1.2 * dt)
+    for g, w in zip(got, want):
+        assert g.tobytes() == w.tobytes()
+    assert np.signbit(got[3]).any()      # the -0.0 offsets of a finished lane change

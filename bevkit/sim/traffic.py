@@ -45,13 +45,18 @@ PALETTE = np.array([[30, 30, 30], [230, 230, 230], [60, 60, 200], [200, 80, 40],
                     [200, 200, 60]], np.uint8)
 
 
+@njit(cache=True)
 def idm_acceleration(v, v0, gap, dv, min_gap=MIN_GAP):
-    """highway-env's IDM, vectorised, with the gap measured bumper to bumper."""
-    v = np.maximum(v, 0.0)
-    free = ACC_MAX * (1.0 - np.power(v / np.maximum(v0, 1e-3), DELTA))
-    ab = ACC_MAX * DECEL_COMFORT
-    s_star = min_gap + np.maximum(0.0, v * TIME_WANTED + v * dv / (2 * math.sqrt(ab)))
-    return free - ACC_MAX * np.square(s_star / np.maximum(gap, 1e-2))
+    """highway-env's IDM for one vehicle, with the gap measured bumper to bumper. The maxima are
+    written as numpy's (`a if a > b else b`: on a tie the second argument, so signed zeros come
+    out as they did when this was vectorised)."""
+    v = v if v > 0.0 else 0.0
+    r = v / (v0 if v0 > 1e-3 else 1e-3)
+    free = ACC_MAX * (1.0 - r ** DELTA)
+    brake = v * TIME_WANTED + v * dv / (2 * math.sqrt(ACC_MAX * DECEL_COMFORT))
+    s_star = min_gap + (0.0 if 0.0 > brake else brake)
+    q = s_star / (gap if gap > 1e-2 else 1e-2)
+    return free - ACC_MAX * (q * q)
 
 
 @dataclass
@@ -80,6 +85,8 @@ class Traffic:
                                   for i in range(len(T))])
         # first successor of every lane (-1: none), looked up every step
         self._succ0 = np.array([succ[0] if succ else -1 for succ in town.successors], np.int64)
+        # and the first predecessor (a connector's approach lane)
+        self._pred0 = np.array([pred[0] if pred else -1 for pred in town.predecessors], np.int64)
         # connector -> lanes it must not share with, and connectors leaving the same lane, flat
         self._conflicts = _flatten(town.conflicts)
         self._siblings = _flatten(town.siblings)
@@ -200,28 +207,16 @@ class Traffic:
                         gap[j], dv[j] = g, self.speed[j] - self.speed[lead]
 
         # vehicles that just took a diverging connector still lead those behind them
-        for m in np.flatnonzero(town.is_connector[self.lane] & (self.s < L + 5.0)):
-            src = town.predecessors[self.lane[m]][0]
-            j = (self.lane == src) & (nxt != self.lane[m])
-            g = rem + self.s[m] - L[m] / 2
-            use = j & (g < gap)
-            gap, dv = np.where(use, g, gap), np.where(use, self.speed - self.speed[m], dv)
+        _diverged_leaders(self.lane, self.s, L, self.speed, nxt, rem, town.is_connector,
+                          self._pred0, gap, dv)
 
         # 2. junction grants
         self._grants(rem, light_state, b_lane, b_s, ego_lane, ego_next, queued)
-        stop = town.is_connector[nxt] & ~self.granted
-        g_stop = np.where(stop, rem - 0.5, 1e3)
 
         # 3. IDM towards the tighter of the leader and the stop line
-        v0 = np.minimum(self.v0, self.cap[self.lane])
-        v0 = np.minimum(v0, self.cap[nxt] + np.maximum(rem, 0) * 0.35)
-        a = np.minimum(idm_acceleration(self.speed, v0, gap, dv),
-                       idm_acceleration(self.speed, v0, g_stop, self.speed))
-        a = np.clip(a, -EMERGENCY_DECEL, ACC_MAX)
-        self.accel = a
-        self.speed = np.maximum(0.0, self.speed + a * dt)
-        self.s = self.s + self.speed * dt
-        self.lat = np.sign(self.lat) * np.maximum(0.0, np.abs(self.lat) - 1.2 * dt)
+        self.accel, self.speed, self.s, self.lat = _idm_step(
+            self.speed, self.s, self.lat, self.v0, self.cap, self.lane, nxt, rem, gap, dv,
+            town.is_connector, self.granted, dt, 1.2 * dt)
 
         # 4. lane transitions
         over = self.s > T.length[self.lane]
@@ -417,6 +412,54 @@ def _leader_gaps(lane, s, front, rem, length, speed, lat, nxt, lane_length, left
         if i >= 0 and rem[k] + lane_length[nxt[k]] + b_s[i] < gap[k]:
             gap[k], dv[k] = rem[k] + lane_length[nxt[k]] + b_s[i], speed[k] - b_v[i]
     return gap, dv, queued
+
+
+@njit(cache=True)
+def _diverged_leaders(lane, s, length, speed, nxt, rem, is_connector, pred0, gap, dv):
+    """A vehicle near the start of a connector still leads the vehicles behind it on the
+    connector's approach lane that go elsewhere: their gap to its rear, where that is tighter
+    (`gap` and `dv` updated in place)."""
+    for m in range(len(s)):
+        if not (is_connector[lane[m]] and s[m] < length[m] + 5.0):
+            continue
+        src = pred0[lane[m]]
+        for k in range(len(s)):
+            if lane[k] == src and nxt[k] != lane[m]:
+                g = rem[k] + s[m] - length[m] / 2
+                if g < gap[k]:
+                    gap[k], dv[k] = g, speed[k] - speed[m]
+
+
+@njit(cache=True)
+def _idm_step(speed, s, lat, v0, cap, lane, nxt, rem, gap, dv, is_connector, granted, dt,
+              lat_step):
+    """One step of every NPC's IDM, towards the tighter of its leader (`gap`, `dv`) and its
+    stop line (when its next lane is a connector it has no grant for), under its lane's speed
+    cap and slowing for the next lane's; and the fading lateral offset of a lane change.
+    Returns new arrays (acceleration, speed, s, lateral offset). Minima and maxima are numpy's
+    (`a if a < b else b`, `a if a > b else b`), so signed zeros are as before."""
+    n = len(s)
+    accel, speed_out, s_out, lat_out = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for k in range(n):
+        c = cap[lane[k]]
+        target = v0[k] if v0[k] < c else c
+        r = rem[k] if rem[k] > 0.0 else 0.0
+        c = cap[nxt[k]] + r * 0.35
+        target = target if target < c else c
+        g_stop = rem[k] - 0.5 if is_connector[nxt[k]] and not granted[k] else 1e3
+        a = idm_acceleration(speed[k], target, gap[k], dv[k])
+        b = idm_acceleration(speed[k], target, g_stop, speed[k])
+        a = a if a < b else b
+        a = a if a > -EMERGENCY_DECEL else -EMERGENCY_DECEL
+        a = a if a < ACC_MAX else ACC_MAX
+        accel[k] = a
+        v = speed[k] + a * dt
+        speed_out[k] = 0.0 if 0.0 > v else v
+        s_out[k] = s[k] + speed_out[k] * dt
+        sign = 1.0 if lat[k] > 0 else (-1.0 if lat[k] < 0 else 0.0)
+        fade = abs(lat[k]) - lat_step
+        lat_out[k] = sign * (0.0 if 0.0 > fade else fade)
+    return accel, speed_out, s_out, lat_out
 
 
 @njit(cache=True)
