@@ -80,9 +80,9 @@ class Traffic:
         self.rng = rng
         T = town.lanes
         self.cap = self._speed_caps()
-        self._on_ring = np.array([bool(town.road_of_lane[i] < 0 and not town.is_connector[i]
-                                       and town.lanes.index[i][0].startswith("ring:"))
-                                  for i in range(len(T))])
+        on_ring = np.array([bool(town.road_of_lane[i] < 0 and not town.is_connector[i]
+                                 and town.lanes.index[i][0].startswith("ring:"))
+                            for i in range(len(T))])
         # first successor of every lane (-1: none), looked up every step
         self._succ0 = np.array([succ[0] if succ else -1 for succ in town.successors], np.int64)
         # and the first predecessor (a connector's approach lane)
@@ -90,8 +90,11 @@ class Traffic:
         # connector -> lanes it must not share with, and connectors leaving the same lane, flat
         self._conflicts = _flatten(town.conflicts)
         self._siblings = _flatten(town.siblings)
-        self._ring_entry = np.array([bool(town.is_connector[i] and self._on_ring[
-            town.successors[i][0]]) for i in range(len(T))])
+        ring_entry = np.array([bool(town.is_connector[i] and on_ring[town.successors[i][0]])
+                               for i in range(len(T))])
+        # vehicles on these hold the ring ahead of them (`_held`)
+        self._circulating = on_ring | ring_entry
+        self._successors = _flatten(town.successors)
         kinds = rng.choice(len(KINDS), size=n, p=[k[1] for k in KINDS])
         self.kind = kinds.astype(np.int64)
         self.length = np.array([rng.uniform(*KINDS[k][2]) for k in kinds])
@@ -238,46 +241,19 @@ class Traffic:
 
     def _holders(self, ego_lane, ego_next):
         """Lanes currently held: occupied connectors/ring lanes, granted connectors."""
-        town, T = self.town, self.town.lanes
-        # counts per lane (np.bincount: the same integers as np.add.at, a fraction of the cost)
-        held = (np.bincount(self.lane, minlength=len(T))
-                + np.bincount(self.next[self.granted], minlength=len(T))).astype(np.int64)
-        # vehicles circulating a roundabout hold the ring ahead of them for RING_HOLD_M
-        rem = T.length[self.lane] - self.s
-        circulating = self._on_ring | self._ring_entry
-        for k in np.flatnonzero(circulating[self.lane] & (rem < RING_HOLD_M)):
-            frontier = [(int(self.next[k]), float(rem[k]))]
-            while frontier:  # every ring arc and exit it may take within RING_HOLD_M
-                lane, ahead = frontier.pop()
-                held[lane] += 1
-                if circulating[lane] and ahead + T.length[lane] < RING_HOLD_M:
-                    frontier += [(s, ahead + T.length[lane]) for s in town.successors[lane]]
-        if ego_lane >= 0:
-            held[ego_lane] += 1
-            if ego_next >= 0:
-                held[ego_next] += 1
-        return held
+        return _held(self.lane, self.s, self.next, self.granted, self.town.lanes.length,
+                     self._circulating, *self._successors, ego_lane, ego_next)
 
     def _grants(self, rem, light_state, b_lane, b_s, ego_lane, ego_next, queued):
         town = self.town
-        nxt = self.next
-        # revoke a grant not yet used when the light turned and stopping is comfortable
-        li = town.light_of_lane[self.lane]
-        lstate = np.where(li >= 0, light_state[np.maximum(li, 0)], GREEN)
-        can_stop = rem > self.speed ** 2 / (2 * 3.0) + 1.0
-        self.granted &= ~((lstate != GREEN) & can_stop & (li >= 0))
-        # a vehicle queued behind another asks only once it is first in line: a grant held
-        # from behind the ego would make the ego yield to a car that waits for it (deadlock)
-        want = town.is_connector[nxt] & ~self.granted & ~queued & (
-            rem < np.maximum(GRANT_RANGE, self.speed * 2.5))
-        if not want.any():
+        li, lstate, can_stop, order = _grant_requests(
+            town.light_of_lane, light_state, self.lane, self.next, self.speed, rem,
+            town.is_connector, self.granted, queued)
+        if len(order) == 0:
             return
-        held = self._holders(ego_lane, ego_next)
-        # first in line first: the grants of one step are given in order of distance
-        order = np.flatnonzero(want)[np.argsort(rem[want], kind="stable")]
-        _grant(order, nxt, li, lstate, can_stop, *self._conflicts, *self._siblings, self.lane,
-               self.s, self.length, self._succ0, b_lane, b_s, town.lanes.length, held,
-               self.granted)
+        _grant(order, self.next, li, lstate, can_stop, *self._conflicts, *self._siblings,
+               self.lane, self.s, self.length, self._succ0, b_lane, b_s, town.lanes.length,
+               self._holders(ego_lane, ego_next), self.granted)
 
     def _lane_changes(self, keys, b_s, b_v, b_lane):
         town, T = self.town, self.town.lanes
@@ -364,6 +340,60 @@ def _grant(order, nxt, li, lstate, can_stop, conflicts, conflict_start, siblings
         if not blocked:
             granted[k] = True
             held[c] += 1
+
+
+@njit(cache=True)
+def _held(lane, s, nxt, granted, lane_length, circulating, succ, succ_start, ego_lane, ego_next):
+    """How many hold each lane: the vehicles on it, those granted into it, those circulating a
+    roundabout towards it (a circulating vehicle holds every ring arc and exit within
+    RING_HOLD_M ahead of it), and the ego on it or granted into it (-1: none)."""
+    held = np.zeros(len(lane_length), np.int64)
+    for k in range(len(lane)):
+        held[lane[k]] += 1
+        if granted[k]:
+            held[nxt[k]] += 1
+    for k in range(len(lane)):
+        rem = lane_length[lane[k]] - s[k]
+        if not (circulating[lane[k]] and rem < RING_HOLD_M):
+            continue
+        frontier, ahead_of = [nxt[k]], [rem]
+        while len(frontier):
+            c, ahead = frontier.pop(), ahead_of.pop()
+            held[c] += 1
+            if circulating[c] and ahead + lane_length[c] < RING_HOLD_M:
+                for j in range(succ_start[c], succ_start[c + 1]):
+                    frontier.append(succ[j])
+                    ahead_of.append(ahead + lane_length[c])
+    if ego_lane >= 0:
+        held[ego_lane] += 1
+        if ego_next >= 0:
+            held[ego_next] += 1
+    return held
+
+
+@njit(cache=True)
+def _grant_requests(light_of_lane, light_state, lane, nxt, speed, rem, is_connector, granted,
+                    queued):
+    """Revoke each unused grant whose light turned while stopping is comfortable (`granted`
+    updated in place); then who asks for a grant this step: vehicles first in line near a
+    connector they have no grant for (a vehicle queued behind another asks only once it is
+    first: a grant held from behind the ego would make the ego yield to a car that waits for
+    it, a deadlock). Returns each vehicle's light (-1: none), its state, whether it can stop,
+    and the askers nearest first."""
+    n = len(lane)
+    li, lstate, can_stop = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.bool_)
+    want = np.zeros(n, np.bool_)
+    for k in range(n):
+        li[k] = light_of_lane[lane[k]]
+        lstate[k] = light_state[li[k]] if li[k] >= 0 else GREEN
+        can_stop[k] = rem[k] > speed[k] * speed[k] / (2 * 3.0) + 1.0
+        if lstate[k] != GREEN and can_stop[k] and li[k] >= 0:
+            granted[k] = False
+        reach = speed[k] * 2.5
+        want[k] = (is_connector[nxt[k]] and not granted[k] and not queued[k]
+                   and rem[k] < (GRANT_RANGE if GRANT_RANGE > reach else reach))
+    asking = np.flatnonzero(want)
+    return li, lstate, can_stop, asking[np.argsort(rem[asking], kind="mergesort")]
 
 
 @njit(cache=True)
