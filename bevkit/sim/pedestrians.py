@@ -84,33 +84,25 @@ class Pedestrians:
         return _near_crossings(self.edge, self.pos, self._cross_start, self._cross_rows, reach)
 
     def update_pose(self):
-        self.xy, self.yaw = _poses(self.base[self.edge], self.edge_len[self.edge], self.pos,
-                                   self.dir, self.cum, self.pts)
+        self.xy, self.yaw = _poses(self.edge, self.base, self.edge_len, self.pos, self.dir,
+                                   self.cum, self.pts)
 
     @property
     def on_road(self) -> np.ndarray:
         return self.town.walk_edge_kind[self.edge] != SIDEWALK
 
     def step(self, dt: float, light_state: np.ndarray, vehicle_xy: np.ndarray | None = None):
-        speed = self.speed
-        if vehicle_xy is not None and len(vehicle_xy):
-            road = np.flatnonzero(self.on_road & (self.speed > 0))
-            if road.size:  # walkers on the road do not walk into a car in front of them
-                speed = speed.copy()
-                speed[road[_vehicle_in_front(self.xy, self.yaw, road, vehicle_xy)]] = 0.0
-        self.pos = self.pos + self.dir * speed * dt
-        done = np.flatnonzero((self.pos < 0) | (self.pos > self.edge_len[self.edge]))
+        if vehicle_xy is None:
+            vehicle_xy = np.zeros((0, 2))
+        town = self.town
+        self.pos, done = _walk(self.pos, self.dir, self.speed, dt, self.edge, self.edge_len,
+                               town.walk_edge_kind, self.xy, self.yaw, vehicle_xy)
         for k in done:
             e = self.edge[k]
-            node = self.town.walk_edges[e][1 if self.dir[k] > 0 else 0]
+            node = town.walk_edges[e][1 if self.dir[k] > 0 else 0]
             self._arrive(k, e, node, light_state, vehicle_xy)
-        # at a crosswalk: the walk signal, then a look (all waiting walkers at once)
-        wk = np.flatnonzero(self.speed == 0)
-        if wk.size:
-            wk = wk[light_state[self.town.walk_edge_light[self.edge[wk]]] == RED]
-        if wk.size and vehicle_xy is not None and len(vehicle_xy):
-            wk = wk[_clear_of_vehicles(self.xy[wk], vehicle_xy, CROSSWALK_CLEAR_M)]
-        self.speed[wk] = self.speed_pref[wk]
+        _start_crossing(self.speed, self.speed_pref, self.edge, town.walk_edge_light,
+                        light_state, self.xy, vehicle_xy)
         self.update_pose()
 
     def _arrive(self, k, e_from, node, light_state, vehicle_xy=None):
@@ -145,13 +137,14 @@ class Pedestrians:
 # the arithmetic)
 
 @njit(cache=True)
-def _poses(edge_base, edge_len, pos, direction, cum, pts):
+def _poses(edge, edge_base, edge_len, pos, direction, cum, pts):
     """Position and heading of each walker at `pos` along its edge's polyline (edges laid end
-    to end in the global arc length `cum`); walking backwards turns the heading by pi."""
+    to end in the global arc length `cum`, edge e from `edge_base[e]`); walking backwards turns
+    the heading by pi."""
     n = len(pos)
     xy, yaw = np.empty((n, 2)), np.empty(n)
     for k in range(n):
-        g = edge_base[k] + min(max(pos[k], 0.0), edge_len[k])
+        g = edge_base[edge[k]] + min(max(pos[k], 0.0), edge_len[edge[k]])
         i = min(max(np.searchsorted(cum, g, side="right") - 1, 0), len(cum) - 2)
         w = min(max((g - cum[i]) / max(cum[i + 1] - cum[i], 1e-9), 0.0), 1.0)
         xy[k, 0] = pts[i, 0] * (1 - w) + pts[i + 1, 0] * w
@@ -159,6 +152,32 @@ def _poses(edge_base, edge_len, pos, direction, cum, pts):
         yaw[k] = math.atan2(pts[i + 1, 1] - pts[i, 1], pts[i + 1, 0] - pts[i, 0]) + (
             0.0 if direction[k] > 0 else math.pi)
     return xy, yaw
+
+
+@njit(cache=True)
+def _walk(pos, direction, speed, dt, edge, edge_len, edge_kind, xy, yaw, vehicle_xy):
+    """Every walker one step along its edge (a walker on the road pauses while a vehicle is
+    closer than YIELD_M in front of it); returns the new positions and the walkers that
+    reached the end of their edge."""
+    new_pos = np.empty(len(pos))
+    for k in range(len(pos)):
+        v = speed[k]
+        if v > 0 and edge_kind[edge[k]] != SIDEWALK and _vehicle_in_front(xy[k], yaw[k],
+                                                                           vehicle_xy):
+            v = 0.0
+        new_pos[k] = pos[k] + direction[k] * v * dt
+    done = np.flatnonzero((new_pos < 0) | (new_pos > edge_len[edge]))
+    return new_pos, done
+
+
+@njit(cache=True)
+def _start_crossing(speed, speed_pref, edge, edge_light, light_state, xy, vehicle_xy):
+    """Walkers waiting at a crosswalk set off (`speed` updated in place) once the road's light
+    is red and no vehicle is within CROSSWALK_CLEAR_M of them."""
+    for k in range(len(speed)):
+        if (speed[k] == 0 and light_state[edge_light[edge[k]]] == RED
+                and _clear_of_vehicles(xy[k:k + 1], vehicle_xy, CROSSWALK_CLEAR_M)[0]):
+            speed[k] = speed_pref[k]
 
 
 @njit(cache=True)
@@ -176,19 +195,14 @@ def _near_crossings(edge, pos, cross_start, cross_rows, reach):
 
 
 @njit(cache=True)
-def _vehicle_in_front(xy, yaw, walkers, vehicle_xy):
-    """For each of `walkers`: is a vehicle closer than YIELD_M ahead of it (along its
-    heading)?"""
-    out = np.zeros(len(walkers), np.bool_)
-    for n in range(len(walkers)):
-        k = walkers[n]
-        c, s = math.cos(yaw[k]), math.sin(yaw[k])
-        for v in range(len(vehicle_xy)):
-            dx, dy = vehicle_xy[v, 0] - xy[k, 0], vehicle_xy[v, 1] - xy[k, 1]
-            if math.hypot(dx, dy) < YIELD_M and dx * c + dy * s > 0:
-                out[n] = True
-                break
-    return out
+def _vehicle_in_front(xy, yaw, vehicle_xy):
+    """Is a vehicle closer than YIELD_M ahead of a walker at `xy` heading `yaw`?"""
+    c, s = math.cos(yaw), math.sin(yaw)
+    for v in range(len(vehicle_xy)):
+        dx, dy = vehicle_xy[v, 0] - xy[0], vehicle_xy[v, 1] - xy[1]
+        if math.hypot(dx, dy) < YIELD_M and dx * c + dy * s > 0:
+            return True
+    return False
 
 
 @njit(cache=True)
