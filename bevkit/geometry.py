@@ -131,6 +131,9 @@ class GeoOrigin:
         """Local metres (x east, y north) -> (lat, lon, alt) in degrees / metres."""
         m, n = self._radii()
         p = np.asarray(xy, dtype=np.float64)
+        if p.shape == (2,) and np.ndim(z) == 0:  # one point (every step's GNSS): no arrays
+            return np.array([self.lat0 + math.degrees(p[1] / m),
+                             self.lon0 + math.degrees(p[0] / n), self.alt0 + float(z)])
         lat = self.lat0 + np.degrees(p[..., 1] / m)
         lon = self.lon0 + np.degrees(p[..., 0] / n)
         alt = self.alt0 + np.broadcast_to(np.asarray(z, dtype=np.float64), lat.shape)

@@ -299,3 +299,46 @@ def test_reset_is_deterministic():
         oa, ra, *_ = a.step(np.array([0.5, 0.1], np.float32))
         ob, rb, *_ = b.step(np.array([0.5, 0.1], np.float32))
     assert np.array_equal(oa["bev"], ob["bev"]) and ra == rb
+
+
+def _route_frame_reference(pts, lo, hi, p, heading):
+    """`route_frame` as numpy and Python floats (the formulation the kernel replaced)."""
+    from bevkit.geometry import clip_scalar, wrap_angle
+    win = pts[lo:hi]
+    k = int(np.argmin(((win - p) ** 2).sum(-1)))
+    best = None
+    for a in (k - 1, k):
+        if a < 0 or a + 1 >= len(win):
+            continue
+        seg = win[a + 1] - win[a]
+        L2 = float(seg @ seg)
+        if L2 < 1e-9:
+            continue
+        t = clip_scalar((p - win[a]) @ seg / L2, 0.0, 1.0)
+        d = float(np.hypot(*(p - (win[a] + t * seg))))
+        if best is None or d < best[0] - 1e-9:
+            cross = seg[0] * (p[1] - win[a][1]) - seg[1] * (p[0] - win[a][0])
+            best = (d, lo + a + t * math.sqrt(L2), math.copysign(d, cross),
+                    math.atan2(seg[1], seg[0]))
+    if best is None:
+        return float(lo + k), float(np.hypot(*(p - win[k]))), 0.0
+    return float(best[1]), float(best[2]), float(wrap_angle(heading - best[3]))
+
+
+def test_route_frame_matches_the_numpy_formulation_bit_for_bit(env):
+    """Random poses about a real route, plus a one-point window, a repeated point (a zero-length
+    segment) and poses past either end."""
+    w = env.world
+    rng = np.random.default_rng(4)
+    pts = w.route.points.copy()
+    pts[12] = pts[11]                                          # a zero-length segment
+    w.route.points = pts
+    for _ in range(300):
+        w.progress = int(rng.integers(0, len(pts) - 1))
+        lo, hi = max(0, w.progress - 5), min(len(pts), w.progress + 40)
+        w.ego.position = pts[min(w.progress, len(pts) - 1)] + rng.normal(0, 3.0, 2)
+        w.ego.heading = float(rng.uniform(-4, 4))
+        want = _route_frame_reference(pts, lo, hi, w.ego.position, w.ego.heading)
+        assert np.array(route_frame(w)).tobytes() == np.array(want).tobytes()
+    w.route.points, w.progress = pts[:1], 0                    # a one-point window
+    assert route_frame(w) == _route_frame_reference(pts[:1], 0, 1, w.ego.position, 0.0)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bevkit.geometry import (BevGrid, GeoOrigin, box_corners, boxes_overlap, ego_to_world,
-                             world_to_ego)
+                             world_to_ego, wrap_angle, wrap_angle_scalar)
 from bevkit.sim.sensors import compass_from_yaw, targets_in_ego, yaw_from_compass
 
 
@@ -117,3 +117,17 @@ def test_box_overlap_agrees_with_opencv_convex_intersection():
     hit = boxes_overlap(a, b)
     assert 50 < hit.sum() < n - 50
     assert np.array_equal(hit[clear], area[clear] > 0)
+
+
+def test_scalar_paths_match_the_array_formulas_bit_for_bit():
+    """The per-step scalar shortcuts (one GNSS point, the compass, `wrap_angle_scalar`) give
+    the bytes of the numpy formulas they stand for, at the wrap-around edges as well."""
+    rng = np.random.default_rng(11)
+    geo = GeoOrigin(48.1, 11.5, 520.0)
+    for p in rng.normal(0, 400, (300, 2)):
+        assert geo.to_gnss(p).tobytes() == geo.to_gnss(p[None])[0].tobytes()
+    edges = [math.pi, -math.pi, math.nextafter(-math.pi, -4), math.nextafter(math.pi, 4), 0.0,
+             -0.0, 2 * math.pi, -2 * math.pi, 3 * math.pi, -3 * math.pi]
+    for a in np.concatenate([rng.uniform(-20, 20, 2000), edges]):
+        assert np.float64(wrap_angle_scalar(a)).tobytes() == wrap_angle(a).tobytes()
+        assert compass_from_yaw(a) == float(np.mod(math.pi / 2 - a, 2 * math.pi))

@@ -46,7 +46,7 @@ from numba import njit
 from bevkit import BevkitError
 from bevkit.config import Config, get_config
 from bevkit.env.pipelines import Pipeline
-from bevkit.geometry import BevGrid, clip_scalar, wrap_angle
+from bevkit.geometry import BevGrid, clip_scalar, wrap_angle_scalar
 from bevkit.render.bev import BevRenderer, LayerHistory, colourise
 from bevkit.sim.ego import Control
 from bevkit.sim.layouts import TOWNS
@@ -89,29 +89,44 @@ def route_frame(world) -> tuple[float, float, float]:
     `world.progress`."""
     pts = world.route.points
     lo, hi = max(0, world.progress - 5), min(len(pts), world.progress + 40)
-    win = pts[lo:hi]
     p = world.ego.position
-    k = int(np.argmin(((win - p) ** 2).sum(-1)))
-    best = None
+    s, lat, h, on_segment = _route_projection(pts, lo, hi, float(p[0]), float(p[1]))
+    if not on_segment:  # a one-point window (end of a finished route)
+        return s, lat, 0.0
+    return s, lat, wrap_angle_scalar(float(world.ego.heading) - h)
+
+
+@njit(cache=True)
+def _route_projection(pts, lo, hi, px, py):
+    """`route_frame`'s projection of (px, py) onto the segments on either side of the route
+    point of pts[lo:hi] nearest to it: (arc position, signed lateral offset, segment heading,
+    True); the nearer segment wins unless the other is within 1e-9 m of it. A one-point window
+    gives (its index, the distance to it, 0, False)."""
+    k, d_min = lo, math.inf
+    for i in range(lo, hi):
+        ex, ey = pts[i, 0] - px, pts[i, 1] - py
+        d2 = ex * ex + ey * ey
+        if d2 < d_min:
+            k, d_min = i, d2
+    found, best_d, best_s, best_lat, best_h = False, 0.0, 0.0, 0.0, 0.0
     for a in (k - 1, k):
-        if a < 0 or a + 1 >= len(win):
+        if a < lo or a + 1 >= hi:
             continue
-        seg = win[a + 1] - win[a]
-        L2 = float(seg @ seg)
-        if L2 < 1e-9:
+        sx, sy = pts[a + 1, 0] - pts[a, 0], pts[a + 1, 1] - pts[a, 1]
+        l2 = sx * sx + sy * sy
+        if l2 < 1e-9:
             continue
-        t = clip_scalar((p - win[a]) @ seg / L2, 0.0, 1.0)
-        q = win[a] + t * seg
-        d = float(np.hypot(*(p - q)))
-        if best is None or d < best[0] - 1e-9:
-            cross = seg[0] * (p[1] - win[a][1]) - seg[1] * (p[0] - win[a][0])
-            best = (d, lo + a + t * math.sqrt(L2), math.copysign(d, cross),
-                    math.atan2(seg[1], seg[0]))
-    if best is None:  # a one-point window (end of a finished route)
-        d = float(np.hypot(*(p - win[k])))
-        return float(lo + k), d, 0.0
-    _, s, lat, h = best
-    return float(s), float(lat), float(wrap_angle(world.ego.heading - h))
+        t = ((px - pts[a, 0]) * sx + (py - pts[a, 1]) * sy) / l2
+        t = 0.0 if 0.0 > t else t             # clip_scalar's order (Python's max, then min)
+        t = 1.0 if 1.0 < t else t
+        d = math.hypot(px - (pts[a, 0] + t * sx), py - (pts[a, 1] + t * sy))
+        if not found or d < best_d - 1e-9:
+            cross = sx * (py - pts[a, 1]) - sy * (px - pts[a, 0])
+            found, best_d, best_s = True, d, a + t * math.sqrt(l2)
+            best_lat, best_h = math.copysign(d, cross), math.atan2(sy, sx)
+    if not found:
+        return float(k), math.hypot(px - pts[k, 0], py - pts[k, 1]), 0.0, False
+    return best_s, best_lat, best_h, True
 
 
 def _obstacle_distance(world, s_ego: float, xy: np.ndarray, corridor: float) -> float:

@@ -7,13 +7,13 @@ import math
 
 import numpy as np
 
-from bevkit.geometry import GeoOrigin, world_to_ego, wrap_angle
+from bevkit.geometry import GeoOrigin, world_to_ego, wrap_angle, wrap_angle_scalar
 
 GRAVITY = 9.81
 
 
 def compass_from_yaw(yaw: float) -> float:
-    return float(np.mod(math.pi / 2 - yaw, 2 * math.pi))
+    return float(math.pi / 2 - yaw) % (2 * math.pi)   # Python's float % is np.mod
 
 
 def yaw_from_compass(compass: float) -> float:
@@ -35,7 +35,7 @@ class Sensors:
         else:
             pv, pyaw = self._prev
             acc_long = (speed - pv) / dt
-            yaw_rate = float(wrap_angle(yaw - pyaw)) / dt
+            yaw_rate = wrap_angle_scalar(yaw - pyaw) / dt
         self._prev = (speed, yaw)
         return {
             "gnss": np.array([lat, lon, alt]),
