@@ -283,10 +283,18 @@ class _StaticRaster:
         s = cv2.warpAffine(self.packed, m, (self.size, self.size),
                            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        np.bitwise_and(s, 1, out=out[0])
-        np.right_shift(s, 1, out=out[2])
-        np.bitwise_and(out[2], 1, out=out[2])
-        np.right_shift(s, 2, out=out[3])
+        _unpack_static(s, out)
+
+
+@njit(cache=True)
+def _unpack_static(packed, out):
+    """Bits 0, 1, 2 of the warped static raster into road, lane, lane_broken (out[0, 2, 3])."""
+    for i in range(packed.shape[0]):
+        for j in range(packed.shape[1]):
+            b = packed[i, j]
+            out[0, i, j] = b & 1
+            out[2, i, j] = (b >> 1) & 1
+            out[3, i, j] = b >> 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -451,15 +459,36 @@ _U8_TL = tuple(stack_value_u8(v) for v in TL_VALUES)
 def frame_planes_u8(layers: np.ndarray) -> np.ndarray:
     """One frame's share of the uint8 ROACH stack, (6, H, W): road, route, lane (solid 255,
     broken 120), vehicle, pedestrian, stop zones (80 / 170 / 255, the brightest on overlaps)."""
-    lay = np.asarray(layers).astype(bool, copy=False).view(np.uint8)
-    out = np.empty((6,) + lay.shape[1:], np.uint8)
-    np.multiply(lay[[0, 1, 2, 4, 5]], _U8_ON, out=out[:5])   # road, route, lane, veh, ped
-    out[2][lay[3].view(bool)] = _U8_BROKEN
-    # max(red, yellow, green) of the float path; the uint8 map is monotone, so it commutes
-    np.multiply(lay[8], _U8_TL[2], out=out[5])
-    np.maximum(out[5], lay[7] * np.uint8(_U8_TL[1]), out=out[5])
-    np.maximum(out[5], lay[6] * np.uint8(_U8_TL[0]), out=out[5])
-    return out
+    return _frame_planes(np.asarray(layers).astype(bool, copy=False).view(np.uint8))
+
+
+@njit(cache=True)
+def _frame_planes(lay):
+    """`frame_planes_u8` of 0/1 layers; plane by plane over flat pixels, which LLVM vectorises.
+    Stop zones: max(red, yellow, green) of the float path; the uint8 map is monotone, so it
+    commutes."""
+    n = lay.shape[1] * lay.shape[2]
+    f = lay.reshape(lay.shape[0], n)
+    out = np.empty((6, n), np.uint8)
+    _scaled(f[0], out[0], _U8_ON)                              # road
+    _scaled(f[1], out[1], _U8_ON)                              # route
+    _scaled(f[4], out[3], _U8_ON)                              # vehicle
+    _scaled(f[5], out[4], _U8_ON)                              # pedestrian
+    lane, solid, broken = out[2], f[2], f[3]
+    for j in range(n):
+        lane[j] = _U8_BROKEN if broken[j] else solid[j] * _U8_ON
+    stop, green, yellow, red = out[5], f[6], f[7], f[8]
+    for j in range(n):
+        a, b, c = red[j] * _U8_TL[2], yellow[j] * _U8_TL[1], green[j] * _U8_TL[0]
+        a = a if a > b else b
+        stop[j] = a if a > c else c
+    return out.reshape((6,) + lay.shape[1:])
+
+
+@njit(cache=True)
+def _scaled(src, dst, value):
+    for j in range(len(src)):
+        dst[j] = src[j] * value
 
 
 class LayerHistory:
