@@ -64,9 +64,9 @@ class InfractionMonitor:
         self.driven_m = 0.0
         st = town.props
         self.static = np.concatenate([town.props, town.buildings]) if len(town.buildings) else st
-        self.static_corners = box_corners(self.static[:, :2], self.static[:, 4],
-                                          self.static[:, 2], self.static[:, 3])
-        self.static_r = np.hypot(self.static[:, 2], self.static[:, 3]) / 2
+        # as the collision kernel takes them (contiguous): centre, yaw, length, width
+        self._static_boxes = tuple(np.ascontiguousarray(c) for c in (
+            self.static[:, :2], self.static[:, 4], self.static[:, 2], self.static[:, 3]))
         lines = np.array([lt.stop_line for lt in town.lights]).reshape(-1, 2, 2)
         self.stop_mid = lines.mean(1)
         self.stop_reach = np.linalg.norm(lines[:, 0] - lines[:, 1], axis=1) / 2 + 10.0
@@ -87,7 +87,9 @@ class InfractionMonitor:
         return False
 
     def check(self, t, prev_xy, xy, yaw, speed, length, width, traffic, peds, light_state,
-              route_lanes_allowed, dist_to_route, ego_lane, waiting) -> list[dict]:
+              allowed_mask, dist_to_route, ego_lane, waiting) -> list[dict]:
+        """This step's events. `allowed_mask`: the lanes the ego may drive on, as a mask over
+        the town's lanes (`World._allowed_lanes`)."""
         town = self.town
         events = []
         ego, diagonal = box_corners(xy, yaw, length, width)[0], math.hypot(length, width)
@@ -95,8 +97,7 @@ class InfractionMonitor:
                 ("collision_vehicle", traffic.xy, traffic.yaw, traffic.length, traffic.width),
                 ("collision_pedestrian", peds.xy, peds.yaw, peds.size[:, 0] * PED_SCALE,
                  peds.size[:, 1] * PED_SCALE),
-                ("collision_static", self.static[:, :2], self.static[:, 4], self.static[:, 2],
-                 self.static[:, 3])):
+                ("collision_static", *self._static_boxes)):
             for k in _boxes_hit(ego, float(xy[0]), float(xy[1]), diagonal, oxy, oyaw, olen,
                                 owid):
                 key = (kind, int(k))
@@ -104,9 +105,8 @@ class InfractionMonitor:
                     events.append({"type": kind, "other": int(k), "t": round(t, 3)})
                 self.last_hit[key] = t
         # red light: crossing a stop line of a red light, moving along its approach
-        near = np.flatnonzero((np.hypot(*(self.stop_mid - np.asarray(xy)).T) < self.stop_reach)
-                              & (light_state == RED))
-        for li in near:
+        for li in _red_lines_near(self.stop_mid, self.stop_reach, light_state, float(xy[0]),
+                                  float(xy[1])):
             lt = town.lights[li]
             if abs(wrap_angle(yaw - lt.heading)) > math.pi / 2:
                 continue
@@ -118,13 +118,8 @@ class InfractionMonitor:
         in_junction = ego_lane >= 0 and (town.is_connector[ego_lane]
                                          or town.road_of_lane[ego_lane] < 0)
         if not in_junction:
-            lanes, s, lat = town.lanes.near(xy, 6.0)
-            # membership by a lane mask (np.isin sorts both arrays)
-            allowed_mask = np.zeros(len(town.lanes), bool)
-            allowed_mask[route_lanes_allowed] = True
-            allowed = allowed_mask[lanes]
-            excess = np.maximum(0, np.abs(lat[allowed]) - town.lanes.width[lanes[allowed]] / 2)
-            outside = excess.min() if excess.size else np.inf
+            lanes, _, lat = town.lanes.near(xy, 6.0)
+            outside = _outside_by(lanes, lat, town.lanes.width, allowed_mask)
             opposite = False
             if ego_lane >= 0 and not allowed_mask[ego_lane]:
                 h = town.lanes.position(np.array([ego_lane]), np.array([0.0]))[1][0]
@@ -145,6 +140,29 @@ class InfractionMonitor:
             events.append({"type": "blocked", "t": round(t, 3)})
             self.still_s = 0.0
         return events
+
+
+@njit(cache=True)
+def _red_lines_near(stop_mid, stop_reach, light_state, x, y):
+    """The lights that are red and whose stop line's middle is within its reach of (x, y)."""
+    near = [0 for _ in range(0)]   # an empty list of ints (numba types it from this)
+    for li in range(len(stop_mid)):
+        if (light_state[li] == RED
+                and math.hypot(stop_mid[li, 0] - x, stop_mid[li, 1] - y) < stop_reach[li]):
+            near.append(li)
+    return near
+
+
+@njit(cache=True)
+def _outside_by(lanes, lat, width, allowed):
+    """How far (m) the ego is outside the nearest of `lanes` that `allowed` (a mask over the
+    town's lanes) lets it use, from its lateral offsets `lat` (inf: none of them)."""
+    best = math.inf
+    for k in range(len(lanes)):
+        if allowed[lanes[k]]:
+            excess = abs(lat[k]) - width[lanes[k]] / 2
+            best = min(best, max(0.0, excess))
+    return best
 
 
 @njit(cache=True)

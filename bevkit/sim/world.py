@@ -200,14 +200,14 @@ class World:
         return float(np.hypot(*(r.points[lo:hi] - self.ego.position).T).min())
 
     def _allowed_lanes(self) -> np.ndarray:
+        """Mask over the town's lanes: the route's lanes about the ego and their neighbours."""
         r = self.route
         lanes = r.lanes[max(0, self.progress - 20): self.progress + 60]
-        # sorted unique lanes and their neighbours, by a mask (np.unique sorts, twice)
         mask = np.zeros(len(self.town.lanes), bool)
         mask[lanes] = True
         for side in (self.town.left_of[lanes], self.town.right_of[lanes]):
             mask[side[side >= 0]] = True
-        return np.flatnonzero(mask)
+        return mask
 
     def held_crossing_ahead(self, within: int) -> int:
         """Route offset (metres from the last passed point) of the first junction connector
