@@ -171,14 +171,8 @@ class Traffic:
         L = self.length
         # 1. blockers: every vehicle's rear, plus the ego and pedestrians on the road, sorted
         # by (lane, s) into one key
-        b_lane = np.concatenate([self.lane, extra.lane])
-        b_s = np.concatenate([self.s - L / 2, extra.s])
-        b_v = np.concatenate([self.speed, extra.speed])
-        walker = np.concatenate([np.zeros(n, bool), extra.walker])
-        keys = b_lane * KEY + b_s + 50.0
-        order = np.argsort(keys, kind="stable")
-        keys, b_s, b_v, b_lane = keys[order], b_s[order], b_v[order], b_lane[order]
-        walker = walker[order]
+        keys, b_lane, b_s, b_v, walker = _sorted_blockers(
+            self.lane, self.s, L, self.speed, extra.lane, extra.s, extra.speed, extra.walker)
         nxt = self.next
         front = self.s + L / 2
         rem = T.length[self.lane] - front       # front bumper to the end of the lane
@@ -394,6 +388,24 @@ def _grant_requests(light_of_lane, light_state, lane, nxt, speed, rem, is_connec
                    and rem[k] < (GRANT_RANGE if GRANT_RANGE > reach else reach))
     asking = np.flatnonzero(want)
     return li, lstate, can_stop, asking[np.argsort(rem[asking], kind="mergesort")]
+
+
+@njit(cache=True)
+def _sorted_blockers(lane, s, length, speed, extra_lane, extra_s, extra_speed, extra_walker):
+    """Every NPC's rear and the extra obstacles (the ego, walkers on the road) as blockers
+    sorted by one key, lane * KEY + rear s + 50 (stable: ties keep NPCs first, in order).
+    Returns (keys, lane, rear s, speed, walker?), each in key order."""
+    n, m = len(lane), len(extra_lane)
+    b_lane, b_s = np.empty(n + m, np.int64), np.empty(n + m)
+    b_v, walker = np.empty(n + m), np.zeros(n + m, np.bool_)
+    for k in range(n):
+        b_lane[k], b_s[k], b_v[k] = lane[k], s[k] - length[k] / 2, speed[k]
+    for k in range(m):
+        b_lane[n + k], b_s[n + k], b_v[n + k] = extra_lane[k], extra_s[k], extra_speed[k]
+        walker[n + k] = extra_walker[k]
+    keys = b_lane * KEY + b_s + 50.0
+    order = np.argsort(keys, kind="mergesort")
+    return keys[order], b_lane[order], b_s[order], b_v[order], walker[order]
 
 
 @njit(cache=True)

@@ -12,7 +12,7 @@ from numba import njit
 
 from bevkit import BevkitError
 from bevkit.config import Config, get_config
-from bevkit.geometry import wrap_angle
+from bevkit.geometry import wrap_angle_scalar
 from bevkit.sim.ego import EgoVehicle, Control
 from bevkit.sim.infractions import InfractionMonitor
 from bevkit.sim.layouts import get_town
@@ -175,7 +175,7 @@ class World:
         ln, s, _ = T.near(self.ego.position, 2.5)
         if len(ln):  # the lanes the ego drives along (all at once: position is elementwise)
             _, h = T.position(ln, s)
-            along = np.abs(wrap_angle(self.ego.heading - h)) < math.pi / 2
+            along = _heading_along(float(self.ego.heading), h)
             ln, s = ln[along], s[along] - self.ego.LENGTH / 2
         walk_ln, walk_s = self.peds.road_obstacles()
         n_ego, n_walk = len(ln), len(walk_ln)
@@ -280,6 +280,15 @@ class World:
                   self.traffic.xy, self.traffic.speed, self.peds.xy, self.light_state):
             h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         return h.hexdigest()
+
+
+@njit(cache=True)
+def _heading_along(heading, lane_heading):
+    """For each lane heading: within 90 degrees of `heading`?"""
+    out = np.empty(len(lane_heading), np.bool_)
+    for k in range(len(lane_heading)):
+        out[k] = abs(wrap_angle_scalar(heading - lane_heading[k])) < math.pi / 2
+    return out
 
 
 @njit(cache=True)
