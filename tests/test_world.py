@@ -105,6 +105,13 @@ def test_light_cycle():
     runs = np.diff(np.flatnonzero(np.diff(states[:, 0] == YELLOW) != 0))
     assert np.isclose(runs[::2] if states[0, 0] != YELLOW else runs[1::2], 30).any()  # 3 s
     assert set(np.unique(states)) == {GREEN, YELLOW, RED}
+    # the kernel against the numpy formulation it replaced
+    for t in np.arange(0, 120, 0.1):
+        phase = np.mod(t + lc.offset, lc.cycle) - lc.group * lc.period
+        want = np.full(len(phase), RED, np.int8)
+        want[(phase >= 0) & (phase < lc.green)] = GREEN
+        want[(phase >= lc.green) & (phase < lc.green + 3.0)] = YELLOW
+        assert np.array_equal(lc.state(t), want)
     offsets = {town.junctions[k].offset_s for k in range(len(town.junctions))}
     assert len(offsets) > 1
 

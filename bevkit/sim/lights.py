@@ -4,6 +4,7 @@ all-red 2 s; each junction starts at a random offset."""
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from bevkit.sim.town import GREEN, RED, YELLOW, Town
 
@@ -24,11 +25,8 @@ class LightCycles:
 
     def state(self, t: float) -> np.ndarray:
         """State of every light at time t: 0 green, 1 yellow, 2 red."""
-        phase = np.mod(t + self.offset, self.cycle) - self.group * self.period
-        out = np.full(len(phase), RED, np.int8)
-        out[(phase >= 0) & (phase < self.green)] = GREEN
-        out[(phase >= self.green) & (phase < self.green + YELLOW_S)] = YELLOW
-        return out
+        return _states(float(t), self.offset, self.cycle, self.group, float(self.period),
+                       float(self.green))
 
     def time_to_change(self, t: float) -> np.ndarray:
         phase = np.mod(t + self.offset - self.group * self.period, self.cycle)
@@ -36,6 +34,22 @@ class LightCycles:
         nxt = np.where(phase < bounds[0], bounds[0] - phase,
                        np.where(phase < bounds[1], bounds[1] - phase, self.cycle - phase))
         return nxt
+
+
+@njit(cache=True)
+def _states(t, offset, cycle, group, period, green):
+    """`LightCycles.state`: each light's phase in its junction's cycle, less its group's start
+    (numba's float % is Python's, which is np.mod's)."""
+    out = np.empty(len(offset), np.int8)
+    for k in range(len(offset)):
+        phase = (t + offset[k]) % cycle[k] - group[k] * period
+        if 0 <= phase < green:
+            out[k] = GREEN
+        elif green <= phase < green + YELLOW_S:
+            out[k] = YELLOW
+        else:
+            out[k] = RED
+    return out
 
 
 __all__ = ["LightCycles", "GREEN", "YELLOW", "RED"]
