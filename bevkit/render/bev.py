@@ -186,6 +186,24 @@ def _strip_px(points: np.ndarray, half_w: float) -> np.ndarray | None:
 
 
 @njit(cache=True)
+def _zones_drawn(light_xy, zone_light, zone_centre, zone_reach, states, ego_x, ego_y,
+                 light_range2, reach_m):
+    """Stop zones whose light is within sqrt(light_range2) of the ego and in a valid state
+    (0-2), and which reach within reach_m of the ego; and their lights' states."""
+    z, state = [0 for _ in range(0)], [0 for _ in range(0)]   # empty, typed by numba
+    for i in range(len(zone_light)):
+        li = zone_light[i]
+        dx, dy = light_xy[li, 0] - ego_x, light_xy[li, 1] - ego_y
+        if not dx * dx + dy * dy <= light_range2:
+            continue
+        dx, dy = zone_centre[i, 0] - ego_x, zone_centre[i, 1] - ego_y
+        if dx * dx + dy * dy <= (reach_m + zone_reach[i]) ** 2 and 0 <= states[li] <= 2:
+            z.append(i)
+            state.append(states[li])
+    return np.array(z, np.int64), np.array(state, np.int64)
+
+
+@njit(cache=True)
 def _band(p, half_w):
     """`_strip_px`'s polygon: repeated points dropped, then each point moved half_w to both
     sides along its normal, the normal of the central difference (one-sided at the ends);
@@ -330,10 +348,6 @@ class BevRenderer:
         """2x3 world metres -> BEV pixels for this snapshot's ego pose."""
         return self.grid.world_to_px_affine(np.asarray(snap.ego_xy, float), float(snap.ego_yaw))
 
-    def _near(self, xy: np.ndarray, ego_xy: np.ndarray, reach: np.ndarray) -> np.ndarray:
-        d = xy - ego_xy
-        return np.flatnonzero((d * d).sum(-1) <= (self._reach_m + reach) ** 2)
-
     def route_polyline(self, route_xy) -> np.ndarray:
         """The part of the dense route drawn: its first `ROUTE_LENGTH_M` metres (world)."""
         r = np.asarray(route_xy, float).reshape(-1, 2)
@@ -344,17 +358,18 @@ class BevRenderer:
         return r
 
     def active_zones(self, snap: Snapshot) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the stop zones drawn this frame (lights within range) and their states."""
+        """Indices of the stop zones drawn this frame and their states: zones of lights within
+        range, in a valid state, that can reach the BEV square."""
         if len(self._zones) == 0 or len(self._light_xy) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         states = np.asarray(snap.light_state, np.int64).reshape(-1)
         if len(states) != len(self._light_xy):
             raise ValueError(f"snapshot has {len(states)} light states, the town has "
                              f"{len(self._light_xy)} lights")
-        d = self._light_xy - np.asarray(snap.ego_xy, float)
-        in_range = (d * d).sum(-1) <= self.light_range_m ** 2
-        z = np.flatnonzero(in_range[self._zone_light])
-        return z, states[self._zone_light[z]]
+        ego = np.asarray(snap.ego_xy, float)
+        return _zones_drawn(self._light_xy, self._zone_light, self._zone_centre,
+                            self._zone_reach, states, float(ego[0]), float(ego[1]),
+                            self.light_range_m ** 2, self._reach_m)
 
     def shapes(self, snap: Snapshot, affine: np.ndarray | None = None):
         """The dynamic shapes of a frame in BEV pixels: a list of (polygons (N,K,2), layer
@@ -383,11 +398,7 @@ class BevRenderer:
                 groups.append((_apply(A, q), np.full(len(q), li)))
         z, state = self.active_zones(snap)
         if len(z):
-            k = self._near(self._zone_centre[z], ego, self._zone_reach[z])
-            ok = (state[k] >= 0) & (state[k] <= 2)
-            z, state = z[k][ok], state[k][ok]
-            if len(z):
-                groups.append((_apply(A, self._zones[z]), 6 + state))
+            groups.append((_apply(A, self._zones[z]), 6 + state))
         return groups
 
     def layers(self, snap: Snapshot) -> np.ndarray:
