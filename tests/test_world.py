@@ -355,3 +355,19 @@ def test_npc_idm_step_matches_the_numpy_formulation_bit_for_bit():
     for g, w in zip(got, want):
         assert g.tobytes() == w.tobytes()
     assert np.signbit(got[3]).any()      # the -0.0 offsets of a finished lane change
+
+
+def test_point_in_quads_matches_the_numpy_formulation():
+    """The stop-zone test (`point_in_quads`, a kernel) against the vectorised cross products it
+    replaced, about Town03's stop zones."""
+    from bevkit.sim.infractions import point_in_quads, quad_edges
+    q = get_town("Town03").stop_zones
+    e = quad_edges(q)
+    rng = np.random.default_rng(0)
+    hits = 0
+    for p in q[rng.integers(0, len(q), 500)].mean(1) + rng.normal(0, 3, (500, 2)):
+        cross = e[..., 0] * (p[1] - q[..., 1]) - e[..., 1] * (p[0] - q[..., 0])
+        want = (cross >= 0).all(-1) | (cross <= 0).all(-1)
+        assert np.array_equal(point_in_quads(p, q, e), want)
+        hits += int(want.any())
+    assert 50 < hits < 450          # both inside and outside are exercised

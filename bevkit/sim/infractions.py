@@ -46,10 +46,23 @@ def point_in_quads(p, quads: np.ndarray, edges: np.ndarray | None = None) -> np.
     quads are fixed (the town's stop zones)."""
     if len(quads) == 0:
         return np.zeros(0, bool)
+    quads = np.asarray(quads, np.float64)
     e = quad_edges(quads) if edges is None else edges
-    r = p[None, None, :] - quads
-    cross = e[..., 0] * r[..., 1] - e[..., 1] * r[..., 0]
-    return (cross >= 0).all(-1) | (cross <= 0).all(-1)
+    return _inside_quads(float(p[0]), float(p[1]), quads, e)
+
+
+@njit(cache=True)
+def _inside_quads(x, y, quads, edges):
+    """`point_in_quads`: inside when the point is on one side of every edge (on it counts)."""
+    out = np.empty(len(quads), np.bool_)
+    for z in range(len(quads)):
+        left, right = True, True
+        for k in range(quads.shape[1]):
+            cross = (edges[z, k, 0] * (y - quads[z, k, 1])
+                     - edges[z, k, 1] * (x - quads[z, k, 0]))
+            left, right = left and cross >= 0, right and cross <= 0
+        out[z] = left or right
+    return out
 
 
 class InfractionMonitor:
