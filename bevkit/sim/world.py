@@ -187,17 +187,16 @@ class World:
         r = self.route
         if self.route_mode == "endless" and len(r.points) - self.progress < ENDLESS_EXTEND_BELOW_M:
             extend_random(r, self.rng)
-        lo, hi = self.progress, min(len(r.points), self.progress + 40)
-        d = np.hypot(*(r.points[lo:hi] - self.ego.position).T)
-        if d.size:
-            k = int(np.argmin(d))
-            if d[k] < 4.0:
-                self.progress = lo + k
+        p = self.ego.position
+        k, d = _nearest_point(r.points, self.progress, min(len(r.points), self.progress + 40),
+                              float(p[0]), float(p[1]))
+        if d < 4.0:
+            self.progress = k
 
     def distance_to_route(self) -> float:
-        r = self.route
-        lo, hi = max(0, self.progress - 5), min(len(r.points), self.progress + 40)
-        return float(np.hypot(*(r.points[lo:hi] - self.ego.position).T).min())
+        r, p = self.route, self.ego.position
+        return _nearest_point(r.points, max(0, self.progress - 5),
+                              min(len(r.points), self.progress + 40), float(p[0]), float(p[1]))[1]
 
     def _allowed_lanes(self) -> np.ndarray:
         """Mask over the town's lanes: the route's lanes about the ego and their neighbours."""
@@ -280,6 +279,18 @@ class World:
                   self.traffic.xy, self.traffic.speed, self.peds.xy, self.light_state):
             h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         return h.hexdigest()
+
+
+@njit(cache=True)
+def _nearest_point(points, lo, hi, x, y):
+    """The point of points[lo:hi] nearest to (x, y) (the first on ties) and its distance;
+    (-1, inf) when the range is empty."""
+    k, d = -1, math.inf
+    for i in range(lo, hi):
+        di = math.hypot(points[i, 0] - x, points[i, 1] - y)
+        if di < d:
+            k, d = i, di
+    return k, d
 
 
 @njit(cache=True)
