@@ -169,26 +169,33 @@ def _nearest_ahead(xy, ego_x, ego_y, ahead, i0, s_ego, reach2, corridor2):
 def light_distance(world, s_ego: float) -> float:
     """Distance along the route to the stop line of the first signalised approach ahead, when
     its light is red or yellow (inf otherwise)."""
-    town = world.town
-    i0 = int(math.floor(s_ego))
-    lanes = world.route.lanes[i0: i0 + LOOKAHEAD_M + 1]
-    if len(lanes) == 0:
+    return _light_ahead(world.route.lanes, world.route.points, int(math.floor(s_ego)),
+                        float(s_ego), world.town.light_of_lane, world.light_state,
+                        world.monitor.stop_mid)
+
+
+@njit(cache=True)
+def _light_ahead(route_lanes, route_points, i0, s_ego, light_of_lane, light_state, stop_mid):
+    """`light_distance`: the first route lane within LOOKAHEAD_M with a light; when that light
+    is not green, the route offset of the route point nearest its stop line's middle (within
+    3 m, among the next LOOKAHEAD_M + 5), if that is ahead of s_ego."""
+    light = -1
+    for i in range(i0, min(len(route_lanes), i0 + LOOKAHEAD_M + 1)):
+        if light_of_lane[route_lanes[i]] >= 0:
+            light = light_of_lane[route_lanes[i]]
+            break
+    if light < 0 or light_state[light] == GREEN:
         return math.inf
-    li = town.light_of_lane[lanes]
-    has = np.flatnonzero(li >= 0)
-    if has.size == 0:
+    j, d2_min = -1, math.inf
+    for i in range(i0, min(len(route_points), i0 + LOOKAHEAD_M + 6)):
+        dx, dy = route_points[i, 0] - stop_mid[light, 0], route_points[i, 1] - stop_mid[light, 1]
+        d2 = dx * dx + dy * dy
+        if d2 < d2_min:
+            j, d2_min = i, d2
+    if j < 0 or d2_min > 9.0:
         return math.inf
-    light = int(li[has[0]])
-    if world.light_state[light] == GREEN:
-        return math.inf
-    mid = np.asarray(town.lights[light].stop_line, float).mean(0)
-    pts = world.route.points[i0: i0 + LOOKAHEAD_M + 6]
-    d2 = ((pts - mid) ** 2).sum(-1)
-    j = int(d2.argmin())
-    if d2[j] > 9.0:
-        return math.inf
-    d = i0 + j - s_ego
-    return float(d) if d > 0 else math.inf
+    d = j - s_ego
+    return d if d > 0 else math.inf
 
 
 def junction_distance(world, s_ego: float) -> float:
