@@ -250,40 +250,19 @@ class Traffic:
                self._holders(ego_lane, ego_next), self.granted)
 
     def _lane_changes(self, keys, b_s, b_v, b_lane):
+        """MOBIL lane changes of a tenth of the fleet (the kernel decides; each decision reads
+        only the vehicle's own state and the blockers, so they are applied afterwards, in
+        order)."""
         town, T = self.town, self.town.lanes
-        cand = np.flatnonzero((self._lc_phase == self._step_i % 10)
-                              & (town.road_of_lane[self.lane] >= 0)
-                              & (self.s > 10) & (self.s < T.length[self.lane] - 35)
-                              & (np.abs(self.lat) < 0.1) & (self.kind != 3))
-        for k in cand:
-            for target, sign in ((town.left_of[self.lane[k]], 1.0),
-                                 (town.right_of[self.lane[k]], -1.0)):
-                if target < 0:
-                    continue
-                s_t = self.s[k] * T.length[target] / T.length[self.lane[k]]
-                on = b_lane == target
-                rel = b_s[on] - s_t
-                ahead = rel[rel > -self.length[k] / 2]
-                behind_mask = rel <= -self.length[k] / 2
-                gap_ahead = ahead.min() - self.length[k] / 2 if ahead.size else 1e3
-                if behind_mask.any():
-                    j = np.argmax(np.where(behind_mask, rel, -1e9))
-                    gap_behind = -rel[j] - self.length[k] / 2 - 5.0
-                    v_behind = b_v[on][j]
-                else:
-                    gap_behind, v_behind = 1e3, 0.0
-                if gap_ahead < 10 or gap_behind < 4 + v_behind * 1.0:
-                    continue  # MOBIL safety: the new follower must not brake hard
-                v0 = min(self.v0[k], self.cap[target])
-                gain = (idm_acceleration(self.speed[k], v0, gap_ahead, 0.0)
-                        - self.accel[k]) + (0.1 if sign < 0 else -0.1)  # keep-right bias
-                if gain > 0.4:
-                    self.lane[k] = target
-                    self.s[k] = s_t
-                    self.lat[k] = -sign * 3.5
-                    self.next[k] = self._choose_next(target)
-                    self.granted[k] = False
-                    break
+        for k, target, s_t, sign in zip(*_lane_change_decisions(
+                self._lc_phase, self._step_i % 10, self.kind, self.lane, self.s, self.lat,
+                self.length, self.v0, self.speed, self.accel, self.cap, town.road_of_lane,
+                town.left_of, town.right_of, T.length, b_lane, b_s, b_v)):
+            self.lane[k] = target
+            self.s[k] = s_t
+            self.lat[k] = -sign * 3.5
+            self.next[k] = self._choose_next(target)
+            self.granted[k] = False
 
     def _count_collisions(self):
         if len(self.s) < 2:
@@ -406,6 +385,50 @@ def _sorted_blockers(lane, s, length, speed, extra_lane, extra_s, extra_speed, e
     keys = b_lane * KEY + b_s + 50.0
     order = np.argsort(keys, kind="mergesort")
     return keys[order], b_lane[order], b_s[order], b_v[order], walker[order]
+
+
+@njit(cache=True)
+def _lane_change_decisions(phase, step_phase, kind, lane, s, lat, length, v0, speed, accel, cap,
+                           road_of_lane, left_of, right_of, lane_length, b_lane, b_s, b_v):
+    """Which vehicles change lane this step, MOBIL-style: those whose phase is due, on a road
+    lane away from its ends, not mid change, not bicycles, try left then right. A change needs
+    10 m free ahead and a new follower that need not brake hard (its gap 4 m + 1 s of its
+    speed), and must gain more than 0.4 m/s2 of IDM acceleration (a 0.1 bias to the right).
+    Returns (vehicle, target lane, s on it, +1 left / -1 right) of each change, in order."""
+    ks, targets = [0 for _ in range(0)], [0 for _ in range(0)]     # empty, typed by numba
+    s_ts, signs = [0.0 for _ in range(0)], [0.0 for _ in range(0)]
+    for k in range(len(lane)):
+        if not (phase[k] == step_phase and road_of_lane[lane[k]] >= 0 and s[k] > 10
+                and s[k] < lane_length[lane[k]] - 35 and abs(lat[k]) < 0.1 and kind[k] != 3):
+            continue
+        half = length[k] / 2
+        for target, sign in ((left_of[lane[k]], 1.0), (right_of[lane[k]], -1.0)):
+            if target < 0:
+                continue
+            s_t = s[k] * lane_length[target] / lane_length[lane[k]]
+            ahead, behind, v_behind, any_behind = math.inf, -math.inf, 0.0, False
+            for j in range(len(b_lane)):
+                if b_lane[j] != target:
+                    continue
+                rel = b_s[j] - s_t
+                if rel > -half:
+                    ahead = min(ahead, rel)
+                elif not any_behind or rel > behind:   # the nearest behind, first on ties
+                    behind, v_behind, any_behind = rel, b_v[j], True
+            gap_ahead = ahead - half if ahead < math.inf else 1e3
+            gap_behind = -behind - half - 5.0 if any_behind else 1e3
+            if gap_ahead < 10 or gap_behind < 4 + v_behind * 1.0:
+                continue  # MOBIL safety: the new follower must not brake hard
+            target_v0 = cap[target] if cap[target] < v0[k] else v0[k]   # Python's min
+            gain = (idm_acceleration(speed[k], target_v0, gap_ahead, 0.0)
+                    - accel[k]) + (0.1 if sign < 0 else -0.1)  # keep-right bias
+            if gain > 0.4:
+                ks.append(k)
+                targets.append(target)
+                s_ts.append(s_t)
+                signs.append(sign)
+                break
+    return ks, targets, s_ts, signs
 
 
 @njit(cache=True)
