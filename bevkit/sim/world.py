@@ -173,15 +173,10 @@ class World:
         """The ego and pedestrians on the road, as lane obstacles for NPCs."""
         T = self.town.lanes
         ln, s, _ = T.near(self.ego.position, 2.5)
-        if len(ln):  # the lanes the ego drives along (all at once: position is elementwise)
-            _, h = T.position(ln, s)
-            along = _heading_along(float(self.ego.heading), h)
-            ln, s = ln[along], s[along] - self.ego.LENGTH / 2
-        walk_ln, walk_s = self.peds.road_obstacles()
-        n_ego, n_walk = len(ln), len(walk_ln)
-        return Obstacles(np.concatenate([ln, walk_ln]), np.concatenate([s, walk_s - WALKER_REAR_M]),
-                         np.concatenate([np.full(n_ego, float(self.ego.speed)), np.zeros(n_walk)]),
-                         np.arange(n_ego + n_walk) >= n_ego)
+        h = T.position(ln, s)[1] if len(ln) else np.zeros(0)
+        return Obstacles(*_lane_obstacles(ln, s, h, float(self.ego.heading),
+                                          float(self.ego.speed), self.ego.LENGTH / 2,
+                                          *self.peds.road_obstacles()))
 
     def _advance_route(self):
         r = self.route
@@ -294,12 +289,25 @@ def _nearest_point(points, lo, hi, x, y):
 
 
 @njit(cache=True)
-def _heading_along(heading, lane_heading):
-    """For each lane heading: within 90 degrees of `heading`?"""
-    out = np.empty(len(lane_heading), np.bool_)
-    for k in range(len(lane_heading)):
-        out[k] = abs(wrap_angle_scalar(heading - lane_heading[k])) < math.pi / 2
-    return out
+def _lane_obstacles(lane, s, lane_heading, heading, speed, half_length, walk_lane, walk_s):
+    """`Obstacles` (lane, rear s, speed, walker?) of the ego on each nearby lane it drives along
+    (heading within 90 degrees of the lane's at its s) and of walkers on the road (from
+    WALKER_REAR_M before their crossing)."""
+    along = np.empty(len(lane), np.bool_)
+    for k in range(len(lane)):
+        along[k] = abs(wrap_angle_scalar(heading - lane_heading[k])) < math.pi / 2
+    n = along.sum() + len(walk_lane)
+    out_lane, out_s, out_v = np.empty(n, np.int64), np.empty(n), np.zeros(n)
+    walker = np.ones(n, np.bool_)
+    i = 0
+    for k in range(len(lane)):
+        if along[k]:
+            out_lane[i], out_s[i], out_v[i], walker[i] = lane[k], s[k] - half_length, speed, False
+            i += 1
+    for k in range(len(walk_lane)):
+        out_lane[i], out_s[i] = walk_lane[k], walk_s[k] - WALKER_REAR_M
+        i += 1
+    return out_lane, out_s, out_v, walker
 
 
 @njit(cache=True)
