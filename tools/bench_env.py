@@ -25,6 +25,8 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+BLOCK = 100   # steps per block for the block statistics
+
 
 def bench_env(steps: int) -> dict:
     from bevkit.env.roach_env import RoachEnv
@@ -34,6 +36,7 @@ def bench_env(steps: int) -> dict:
     env.reset(seed=0)
     f = RouteFollower()
     resets, total, cpu = 0, 0.0, 0.0
+    blocks = np.zeros((steps + BLOCK - 1) // BLOCK)   # CPU seconds of each block of steps
     for i in range(steps + 20):
         c = f(env.world)
         a = np.array([c.throttle if c.throttle > 0 else -c.brake, c.steer], np.float32)
@@ -45,8 +48,16 @@ def bench_env(steps: int) -> dict:
         if i >= 20:
             total += time.perf_counter() - t0
             cpu += time.process_time() - p0
+            blocks[(i - 20) // BLOCK] += time.process_time() - p0
+    per_step = blocks[:steps // BLOCK] / BLOCK * 1e3
     return {"env_steps_per_s": round(steps / total, 1), "env_ms_per_step": round(
         total / steps * 1e3, 3), "env_steps_per_cpu_s": round(steps / max(cpu, 1e-9), 1),
+        # the same steps in every run (the simulation is deterministic), so the median block
+        # is a figure that bursts of other work on the machine move less than the mean
+        "env_cpu_ms_per_step_median_block": round(float(np.median(per_step)), 3)
+        if len(per_step) else None,
+        "env_cpu_ms_per_step_best_block": round(float(per_step.min()), 3)
+        if len(per_step) else None,
         "env_resets": resets}
 
 
@@ -101,6 +112,9 @@ def main():
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--updates", type=int, default=2)
     ap.add_argument("--highway-steps", type=int, default=200)
+    ap.add_argument("--env-only", action="store_true",
+                    help="time the environment alone (no PPO loop, no highway-env): for "
+                         "alternating runs of two checkouts")
     ap.add_argument("--ppo-threads", metavar="N,N",
                     help="also time the PPO loop at these torch thread counts, with the "
                          "speed-up over one thread (e.g. 1,2)")
@@ -111,8 +125,13 @@ def main():
         ap.error(f"--ppo-threads: expected thread counts such as 1,2, got {args.ppo_threads!r}")
     if any(n < 1 for n in threads):
         ap.error("--ppo-threads: thread counts start at 1")
-    out = {"preset": "cpu", "town": "Town03", "vehicles": 60, "pedestrians": 100}
+    from bevkit.agents import git_revision
+    out = {"code": git_revision(), "preset": "cpu", "town": "Town03", "vehicles": 60,
+           "pedestrians": 100}
     out.update(bench_env(args.steps))
+    if args.env_only:
+        print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+        return
     out.update(bench_ppo(args.updates))
     # the baseline: the same loop with the encoder in the default memory layout
     base = bench_ppo(args.updates, channels_last=False)
