@@ -371,3 +371,27 @@ def test_point_in_quads_matches_the_numpy_formulation():
         assert np.array_equal(point_in_quads(p, q, e), want)
         hits += int(want.any())
     assert 50 < hits < 450          # both inside and outside are exercised
+
+
+def test_lane_holders_match_the_python_formulation():
+    """`Traffic.held_lanes` (a kernel) against the loops it replaced, roundabout holds included,
+    over a drive through Town03's traffic."""
+    from bevkit.sim.traffic import RING_HOLD_M
+    w = World("Town03", get_config("cpu", ["sim.vehicles=60", "sim.pedestrians=0"]), seed=0)
+    tr, T, f = w.traffic, w.town.lanes, RouteFollower()
+    ring_steps = 0
+    for _ in range(300):
+        w.step(f(w))
+        held = (np.bincount(tr.lane, minlength=len(T))
+                + np.bincount(tr.next[tr.granted], minlength=len(T))).astype(np.int64)
+        rem = T.length[tr.lane] - tr.s
+        for k in np.flatnonzero(tr._circulating[tr.lane] & (rem < RING_HOLD_M)):
+            ring_steps += 1
+            frontier = [(int(tr.next[k]), float(rem[k]))]
+            while frontier:
+                lane, ahead = frontier.pop()
+                held[lane] += 1
+                if tr._circulating[lane] and ahead + T.length[lane] < RING_HOLD_M:
+                    frontier += [(s, ahead + T.length[lane]) for s in w.town.successors[lane]]
+        assert np.array_equal(tr.held_lanes(), held)
+    assert ring_steps > 50          # the roundabout hold is exercised

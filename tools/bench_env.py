@@ -15,6 +15,7 @@ second of this process (the latter is what one free core would give when the mac
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import tempfile
@@ -28,20 +29,23 @@ import numpy as np  # noqa: E402
 BLOCK = 100   # steps per block for the block statistics
 
 
-def bench_env(steps: int) -> dict:
+def bench_env(steps: int, digest: bool = False) -> dict:
+    """``digest``: also a SHA-256 of every observation, reward, info and world state of the run
+    (outside the timed calls), so that two checkouts can be compared for identical bytes."""
     from bevkit.env.roach_env import RoachEnv
     from bevkit.sim.follower import RouteFollower
     env = RoachEnv(preset="cpu", towns=["Town03"],
                    overrides=["sim.vehicles=60", "sim.pedestrians=100"])
     env.reset(seed=0)
     f = RouteFollower()
+    h = hashlib.sha256()
     resets, total, cpu = 0, 0.0, 0.0
     blocks = np.zeros((steps + BLOCK - 1) // BLOCK)   # CPU seconds of each block of steps
     for i in range(steps + 20):
         c = f(env.world)
         a = np.array([c.throttle if c.throttle > 0 else -c.brake, c.steer], np.float32)
         t0, p0 = time.perf_counter(), time.process_time()
-        _, _, term, trunc, _ = env.step(a)
+        obs, r, term, trunc, info = env.step(a)
         if term or trunc:
             env.reset()
             resets += 1
@@ -49,6 +53,11 @@ def bench_env(steps: int) -> dict:
             total += time.perf_counter() - t0
             cpu += time.process_time() - p0
             blocks[(i - 20) // BLOCK] += time.process_time() - p0
+        if digest:
+            for x in (obs["bev"], obs["measurements"], np.float64(r)):
+                h.update(np.ascontiguousarray(x).tobytes())
+            h.update(repr(sorted((k, str(v)) for k, v in info.items())).encode())
+            h.update(env.world.state_hash().encode())
     per_step = blocks[:steps // BLOCK] / BLOCK * 1e3
     return {"env_steps_per_s": round(steps / total, 1), "env_ms_per_step": round(
         total / steps * 1e3, 3), "env_steps_per_cpu_s": round(steps / max(cpu, 1e-9), 1),
@@ -58,7 +67,7 @@ def bench_env(steps: int) -> dict:
         if len(per_step) else None,
         "env_cpu_ms_per_step_best_block": round(float(per_step.min()), 3)
         if len(per_step) else None,
-        "env_resets": resets}
+        "env_resets": resets, **({"env_digest": h.hexdigest()} if digest else {})}
 
 
 def bench_ppo(updates: int, threads: int = 1, channels_last: bool = True) -> dict:
@@ -115,6 +124,9 @@ def main():
     ap.add_argument("--env-only", action="store_true",
                     help="time the environment alone (no PPO loop, no highway-env): for "
                          "alternating runs of two checkouts")
+    ap.add_argument("--digest", action="store_true",
+                    help="also print a SHA-256 of every observation, reward, info and world "
+                         "state of the env run (two checkouts should agree)")
     ap.add_argument("--ppo-threads", metavar="N,N",
                     help="also time the PPO loop at these torch thread counts, with the "
                          "speed-up over one thread (e.g. 1,2)")
@@ -128,7 +140,7 @@ def main():
     from bevkit.agents import git_revision
     out = {"code": git_revision(), "preset": "cpu", "town": "Town03", "vehicles": 60,
            "pedestrians": 100}
-    out.update(bench_env(args.steps))
+    out.update(bench_env(args.steps, args.digest))
     if args.env_only:
         print(json.dumps(out) if args.json else "\n".join(f"{k}: {v}" for k, v in out.items()))
         return
