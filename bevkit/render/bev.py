@@ -470,7 +470,8 @@ _U8_TL = tuple(stack_value_u8(v) for v in TL_VALUES)
 def frame_planes_u8(layers: np.ndarray) -> np.ndarray:
     """One frame's share of the uint8 ROACH stack, (6, H, W): road, route, lane (solid 255,
     broken 120), vehicle, pedestrian, stop zones (80 / 170 / 255, the brightest on overlaps)."""
-    return _frame_planes(np.asarray(layers).astype(bool, copy=False).view(np.uint8))
+    lay = np.ascontiguousarray(np.asarray(layers).astype(bool, copy=False))
+    return _frame_planes(lay.view(np.uint8))   # the kernel reshapes: C order needed
 
 
 @njit(cache=True)
