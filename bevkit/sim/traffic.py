@@ -225,7 +225,7 @@ class Traffic:
                 self.granted[k] = False
         # 5. lane changes, a tenth of the fleet per step
         self._step_i += 1
-        self._lane_changes(keys, b_s, b_v, b_lane)
+        self._lane_changes(b_lane, b_s, b_v)
         self.update_pose()
         self._count_collisions()
 
@@ -249,7 +249,7 @@ class Traffic:
                self.lane, self.s, self.length, self._succ0, b_lane, b_s, town.lanes.length,
                self._holders(ego_lane, ego_next), self.granted)
 
-    def _lane_changes(self, keys, b_s, b_v, b_lane):
+    def _lane_changes(self, b_lane, b_s, b_v):
         """MOBIL lane changes of a tenth of the fleet (the kernel decides; each decision reads
         only the vehicle's own state and the blockers, so they are applied afterwards, in
         order)."""
