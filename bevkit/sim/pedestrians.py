@@ -105,7 +105,7 @@ class Pedestrians:
                         light_state, self.xy, vehicle_xy)
         self.update_pose()
 
-    def _arrive(self, k, e_from, node, light_state, vehicle_xy=None):
+    def _arrive(self, k, e_from, node, light_state, vehicle_xy):
         town = self.town
         # jaywalkers still look first: no vehicle within JAYWALK_CLEAR_M
         clear = self._clear(town.walk_nodes[node], vehicle_xy, JAYWALK_CLEAR_M)
@@ -129,8 +129,9 @@ class Pedestrians:
 
     @staticmethod
     def _clear(xy, vehicle_xy, radius) -> bool:
-        return vehicle_xy is None or len(vehicle_xy) == 0 or bool(_clear_of_vehicles(
-            np.asarray(xy, np.float64).reshape(1, 2), vehicle_xy, radius)[0])
+        """No vehicle within `radius` of xy (`vehicle_xy` (V, 2), possibly empty)."""
+        return bool(_clear_of_vehicles(np.asarray(xy, np.float64).reshape(1, 2), vehicle_xy,
+                                       radius)[0])
 
 
 # per-step kernels (numba: a hundred walkers, where numpy's per-call overhead costs more than
