@@ -171,7 +171,7 @@ def light_distance(world, s_ego: float) -> float:
     its light is red or yellow (inf otherwise)."""
     return _light_ahead(world.route.lanes, world.route.points, int(math.floor(s_ego)),
                         float(s_ego), world.town.light_of_lane, world.light_state,
-                        world.monitor.stop_mid)
+                        world.town.stop_line_mid)
 
 
 @njit(cache=True)

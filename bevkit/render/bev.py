@@ -336,8 +336,7 @@ class BevRenderer:
         self._zone_centre = self._zones.mean(1)
         self._zone_reach = np.linalg.norm(self._zones - self._zone_centre[:, None], axis=-1).max(
             1, initial=0.0) if len(self._zones) else np.zeros(0)
-        self._light_xy = (np.array([np.asarray(lt.stop_line, float).mean(0)
-                                    for lt in town.lights]).reshape(-1, 2))
+        self._light_xy = town.stop_line_mid
         # radius of a disc around the ego that holds the whole BEV square (to cull actors)
         u0, v0 = grid.origin_uv
         n = grid.size_px

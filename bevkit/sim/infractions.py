@@ -81,7 +81,6 @@ class InfractionMonitor:
         self._static_boxes = tuple(np.ascontiguousarray(c) for c in (
             self.static[:, :2], self.static[:, 4], self.static[:, 2], self.static[:, 3]))
         lines = np.array([lt.stop_line for lt in town.lights]).reshape(-1, 2, 2)
-        self.stop_mid = lines.mean(1)
         self.stop_reach = np.linalg.norm(lines[:, 0] - lines[:, 1], axis=1) / 2 + 10.0
         self._zone_edges = quad_edges(town.stop_zones) if len(town.stop_zones) else None
 
@@ -118,7 +117,7 @@ class InfractionMonitor:
                     events.append({"type": kind, "other": int(k), "t": round(t, 3)})
                 self.last_hit[key] = t
         # red light: crossing a stop line of a red light, moving along its approach
-        for li in _red_lines_near(self.stop_mid, self.stop_reach, light_state, float(xy[0]),
+        for li in _red_lines_near(town.stop_line_mid, self.stop_reach, light_state, float(xy[0]),
                                   float(xy[1])):
             lt = town.lights[li]
             if abs(wrap_angle(yaw - lt.heading)) > math.pi / 2:

@@ -13,6 +13,7 @@ line) and the last is at the curb.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -339,6 +340,13 @@ class Town:
     @property
     def light_style(self) -> str:
         return self.layout.light_style
+
+    @functools.cached_property
+    def stop_line_mid(self) -> np.ndarray:
+        """(n_lights, 2) the middle of each light's stop line: where the BEV measures a
+        light's range, the red-light check its reach and the reward the distance to it."""
+        return np.array([np.asarray(lt.stop_line, float).mean(0)
+                         for lt in self.lights]).reshape(-1, 2)
 
     def summary(self) -> dict:
         size = self.bounds[1] - self.bounds[0]
